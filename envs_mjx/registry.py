@@ -1,0 +1,48 @@
+"""Task registry: ``make(name, **overrides)`` and ``list_envs()``.
+
+Every task class has a frozen dataclass ``Config`` with its defaults and takes it as its only
+constructor argument; overrides replace fields of that config. Tasks are imported lazily so that
+listing envs (or making a pure-JAX one) never pays for compiling MuJoCo models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+
+from envs_mjx.core import Env
+
+# name -> (module, class). Keep sorted by suite, then name.
+_TASKS: dict[str, tuple[str, str]] = {
+    # small pure-JAX tasks
+    "blind_nav": ("envs_mjx.tasks.blind_nav", "BlindNav"),
+    "bumps_2d": ("envs_mjx.tasks.bumps_2d", "Bumps2D"),
+    "car_flag": ("envs_mjx.tasks.car_flag", "CarFlag"),
+}
+
+
+def list_envs() -> list[str]:
+    return sorted(_TASKS)
+
+
+def task_class(name: str) -> type:
+    if name not in _TASKS:
+        raise ValueError(f"unknown env {name!r}; valid envs: {', '.join(list_envs())}")
+    module, cls = _TASKS[name]
+    return getattr(importlib.import_module(module), cls)
+
+
+def default_config(name: str):
+    return task_class(name).Config()
+
+
+def make(name: str, **overrides) -> Env:
+    """The task ``name`` (unwrapped: no batch axis, truncation or auto-reset; see
+    ``envs_mjx.core.wrap_for_training``), with its config fields replaced by ``overrides``."""
+    cls = task_class(name)
+    config = cls.Config()
+    fields = {f.name for f in dataclasses.fields(config)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown override(s) {unknown} for env {name!r}; valid: {sorted(fields)}")
+    return cls(dataclasses.replace(config, **overrides))
