@@ -57,6 +57,8 @@ class KeySpec:
         if self.kind == "vector":
             if len(self.shape) != 1:
                 raise ValueError(f"a vector key needs a rank-1 shape, got {self.shape}")
+            if self.dtype != np.float32:
+                raise ValueError(f"a vector key must be float32, got {self.dtype}")
         elif self.kind == "image":
             if len(self.shape) != 3 or self.shape[-1] not in (1, 3, 4):
                 raise ValueError(

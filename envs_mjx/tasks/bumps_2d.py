@@ -1,0 +1,142 @@
+"""``bumps_2d``: find the larger of two bumps on a 4 x 4 grid by touch (tasks.md §6.1).
+
+A finger on a slider moves one cell per step. What it feels (the target stream) is its own cell,
+the binned finger deflection θ and its previous action; the bump cells are privileged. Touch
+reveals a bump only at the finger's own cell, and its size only through θ:
+
+    θ = 2 on a flat cell; on a bump cell θ = 4 (big) or 3 (small) after a move in +x or +y or a
+    stay, and θ = 0 (big) or 1 (small) after a move in −x or −y.
+
+(The original bins the deflection of a simulated compliant finger; this exact table keeps its
+information structure.) Choosing "stay" on the big bump's cell once both bump cells have been
+visited gives reward 1 and ends the episode. A move at the border does nothing and counts as a
+stay in every respect: the recorded previous action, θ and the reward. The 100-step time limit
+is the episode wrapper's job.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs_mjx.core import ActionSpec, Env, EnvState, ObsSpec, initial_state, next_state, vector
+
+LEFT, RIGHT, BACKWARD, FORWARD, STAY = range(5)
+# One row per discrete action: the cell offset (dx, dy).
+MOVES = jnp.array([[-1, 0], [1, 0], [0, -1], [0, 1], [0, 0]], jnp.int32)
+THETA_FLAT, THETA_MAX = 2, 4
+
+
+@struct.dataclass
+class BumpsPhysics:
+    finger: jax.Array  # int32 (2,): the finger's cell (x, y)
+    big: jax.Array  # int32 (2,): the big bump's cell
+    small: jax.Array  # int32 (2,): the small bump's cell
+    visited: jax.Array  # bool (2,): the finger has been on (big, small)
+    theta: jax.Array  # int32 (): binned finger deflection, 0..4
+    prev_action: jax.Array  # int32 (): the last effective action (border moves are stays)
+
+
+def all_cells(grid_size: int) -> jax.Array:
+    """(grid_size², 2) int32 cells (x, y), index = x + grid_size * y."""
+    index = jnp.arange(grid_size * grid_size)
+    return jnp.stack([index % grid_size, index // grid_size], axis=-1).astype(jnp.int32)
+
+
+def sample_cell(key: jax.Array, cells: jax.Array, allowed: jax.Array) -> jax.Array:
+    """A cell drawn uniformly among the rows of ``cells`` where ``allowed`` holds."""
+    index = jax.random.choice(key, cells.shape[0], p=allowed / jnp.sum(allowed))
+    return cells[index]
+
+
+def sample_layout(key: jax.Array, grid_size: int):
+    """Big bump anywhere; small bump at squared distance > 1 from it; finger on neither."""
+    big_key, small_key, finger_key = jax.random.split(key, 3)
+    cells = all_cells(grid_size)
+    everywhere = jnp.ones(cells.shape[0], bool)
+    big = sample_cell(big_key, cells, everywhere)
+    small = sample_cell(small_key, cells, jnp.sum((cells - big) ** 2, axis=-1) > 1)
+    free = jnp.any(cells != big, axis=-1) & jnp.any(cells != small, axis=-1)
+    finger = sample_cell(finger_key, cells, free)
+    return finger, big, small
+
+
+def deflection(action: jax.Array, on_big: jax.Array, on_small: jax.Array) -> jax.Array:
+    """θ from the table in the module docstring."""
+    pushes_negative = (action == LEFT) | (action == BACKWARD)
+    big_theta = jnp.where(pushes_negative, 0, 4)
+    small_theta = jnp.where(pushes_negative, 1, 3)
+    return jnp.where(on_big, big_theta, jnp.where(on_small, small_theta, THETA_FLAT))
+
+
+def observe(physics: BumpsPhysics, grid_size: int) -> dict:
+    scale = 1.0 / (grid_size - 1)
+    feel = jnp.stack([physics.theta / THETA_MAX, physics.prev_action / (len(MOVES) - 1)])
+    bumps = jnp.concatenate([physics.big, physics.small]) * scale
+    return {"target": {"obs": jnp.concatenate([physics.finger * scale, feel]).astype(jnp.float32)},
+            "privileged": {"bumps": bumps.astype(jnp.float32)}}
+
+
+def sim_state(physics: BumpsPhysics, grid_size: int) -> jax.Array:
+    """RMA+'s simulator state: finger and bump cells scaled to [0, 1], then the visited flags."""
+    cells = jnp.concatenate([physics.finger, physics.big, physics.small]) / (grid_size - 1)
+    return jnp.concatenate([cells, physics.visited]).astype(jnp.float32)
+
+
+def touch_step(physics: BumpsPhysics, chosen: jax.Array, grid_size: int):
+    """Move (or stay), feel, and check success. Returns (physics, success)."""
+    target = physics.finger + MOVES[chosen]
+    inside = jnp.all((target >= 0) & (target < grid_size))
+    action = jnp.where(inside, chosen, STAY)
+    finger = jnp.where(inside, target, physics.finger)
+    on_big, on_small = jnp.all(finger == physics.big), jnp.all(finger == physics.small)
+    visited = physics.visited | jnp.stack([on_big, on_small])
+    success = (action == STAY) & on_big & jnp.all(visited)
+    physics = physics.replace(finger=finger, visited=visited, prev_action=action.astype(jnp.int32),
+                              theta=deflection(action, on_big, on_small).astype(jnp.int32))
+    return physics, success
+
+
+class Bumps2D(Env):
+    """Touch both bumps, then stay on the bigger one."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        grid_size: int = 4
+        episode_length: int = 100
+
+    def __init__(self, config: "Bumps2D.Config"):
+        if config.grid_size < 2:
+            raise ValueError(f"grid_size must be >= 2 (two bumps and a free cell), "
+                             f"got {config.grid_size}")
+        if config.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {config.episode_length}")
+        self.config = config
+        self.episode_length = config.episode_length
+        self.obs_spec = ObsSpec.from_keys(obs=vector(4, "target"), bumps=vector(4, "privileged"))
+        self.action_spec = ActionSpec(size=len(MOVES), discrete=True)
+
+    def reset_to(self, finger: jax.Array, big: jax.Array, small: jax.Array) -> EnvState:
+        """The initial state with the given cells (``reset`` draws them at random); the finger
+        starts undeflected with "stay" as its previous action."""
+        physics = BumpsPhysics(
+            finger=jnp.asarray(finger, jnp.int32), big=jnp.asarray(big, jnp.int32),
+            small=jnp.asarray(small, jnp.int32), visited=jnp.zeros(2, bool),
+            theta=jnp.asarray(THETA_FLAT, jnp.int32), prev_action=jnp.asarray(STAY, jnp.int32))
+        size = self.config.grid_size
+        return initial_state(physics, observe(physics, size),
+                             info={"sim_state": sim_state(physics, size)},
+                             metrics={"success": 0.0})
+
+    def _reset(self, key):
+        return self.reset_to(*sample_layout(key, self.config.grid_size))
+
+    def _step(self, state, action):
+        size = self.config.grid_size
+        physics, success = touch_step(state.physics, jnp.argmax(action), size)
+        return next_state(state, physics, observe(physics, size), reward=success,
+                          terminated=success, info={"sim_state": sim_state(physics, size)},
+                          metrics={"success": success})
