@@ -17,6 +17,10 @@ to ``step`` ignores its action and returns the first observation of a fresh epis
 ``info["is_first"]`` set and zero reward. This way every call yields exactly one transition for
 replay, and the terminal frame is never lost. The finished episode's statistics stay in
 ``info["last_episode"]`` until the next episode ends.
+
+Every task also puts its simulator state (tasks.md's ``sim_state``, a float32 vector used only by
+the RMA+ baseline) in ``info["sim_state"]``, outside ``obs``: Dreamer methods never see it and
+replay does not store it.
 """
 
 from __future__ import annotations
@@ -243,6 +247,14 @@ class Env(abc.ABC):
     def reset(self, key: jax.Array) -> EnvState:
         return self._reset(key)
 
+    def reset_each(self, keys: jax.Array) -> EnvState:
+        """Reset every env of the batch from its own key; ``keys`` has shape ``batch_shape``."""
+        if self.batch_shape:
+            raise NotImplementedError(
+                f"{type(self).__name__} has batch shape {self.batch_shape} but no reset_each; "
+                f"put batching (VmapWrapper) directly under the wrapper that resets per env")
+        return self.reset(keys)
+
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         return self._step(state, self.action_spec.check(action, self.batch_shape))
 
@@ -374,12 +386,49 @@ class EpisodeWrapper(Wrapper):
                            info=info, metrics=metrics)
 
 
-class AutoResetWrapper(Wrapper):
-    """Delayed auto-reset (see the module docstring).
+# Info entries that describe the env's history rather than its episode: a fresh episode keeps them.
+_KEPT_ACROSS_RESETS = ("last_episode", "unstable_count")
 
-    By default each reset draws a fresh random initial state from the key carried in
-    ``info["reset_key"]``. ``cached=True`` instead restores the very first initial state of this
+
+def _keys_for_batch(key: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
+    """One independent key per env of the batch (``key`` itself when unbatched)."""
+    if not batch_shape:
+        return key
+    keys = jax.random.split(key, int(np.prod(batch_shape)))
+    return keys.reshape(batch_shape + keys.shape[1:])   # raw uint32 keys keep their last axis
+
+
+def _split_each(keys: jax.Array, batch_ndim: int) -> tuple[jax.Array, jax.Array]:
+    """Split every key of a batch of keys in two."""
+    split = jax.random.split
+    for _ in range(batch_ndim):
+        split = jax.vmap(split)
+    pairs = split(keys)
+    batch_index = (slice(None),) * batch_ndim
+    return pairs[batch_index + (0,)], pairs[batch_index + (1,)]
+
+
+def _select_per_env(done: jax.Array, if_done, otherwise):
+    """Per env of the batch, the leaves of ``if_done`` where ``done`` else those of ``otherwise``."""
+
+    def pick(a, b):
+        mask = done.reshape(done.shape + (1,) * (jnp.ndim(a) - done.ndim))
+        return jnp.where(mask, a, b)
+
+    return jax.tree.map(pick, if_done, otherwise)
+
+
+class AutoResetWrapper(Wrapper):
+    """Delayed auto-reset (see the module docstring), for a single env or a batch of envs.
+
+    By default each reset draws a fresh random initial state from the per-env key carried in
+    ``info["reset_key"]``. ``cached=True`` instead restores the very first initial state of each
     env (cheaper for expensive resets, but every episode then starts the same way: opt-in only).
+
+    Wrap the *batched* env (``wrap_for_training`` does): the reset is then skipped, by a real
+    ``lax.cond``, on every step where no env of the batch has finished, instead of running for
+    every env on every step as it would under ``vmap``. (If the whole step is itself vmapped,
+    e.g. over seeds, the cond becomes a select again; results are the same.)
     """
 
     def __init__(self, env: Env, cached: bool = False):
@@ -387,31 +436,33 @@ class AutoResetWrapper(Wrapper):
         self.cached = cached
 
     def _reset(self, key):
-        key, reset_key = jax.random.split(key)
-        state = self.env.reset(reset_key)
-        info = {**state.info, "reset_key": key}
+        batch_shape = self.env.batch_shape
+        carry_keys, reset_keys = _split_each(_keys_for_batch(key, batch_shape), len(batch_shape))
+        state = self.env.reset_each(reset_keys)
+        info = {**state.info, "reset_key": carry_keys}
         if self.cached:
             info["cached_first"] = state
         return state.replace(info=info)
 
     def _step(self, state, action):
-        # Under vmap, lax.cond becomes a select and both branches run every step; with
-        # cached=True the reset branch is a copy instead of a fresh reset.
-        key, reset_key = jax.random.split(state.info["reset_key"])
-        keep = {k: state.info[k] for k in ("last_episode", "unstable_count") if k in state.info}
-        extra = {"reset_key": key}
+        carry_keys, reset_keys = _split_each(state.info["reset_key"], len(self.env.batch_shape))
+        extra = {"reset_key": carry_keys}
         if self.cached:
             extra["cached_first"] = state.info["cached_first"]
+        done = state.is_last
 
-        def fresh_episode(_):
-            fresh = state.info["cached_first"] if self.cached else self.env.reset(reset_key)
-            return fresh.replace(info={**fresh.info, **keep, **extra})
-
-        def continue_episode(_):
+        def step_all(_):
             nxt = self.env.step(state, action)
             return nxt.replace(info={**nxt.info, **extra})
 
-        return jax.lax.cond(state.is_last, fresh_episode, continue_episode, None)
+        def step_and_reset_finished(_):
+            # A finished env's step result is discarded: its action is ignored (delayed reset).
+            fresh = state.info["cached_first"] if self.cached else self.env.reset_each(reset_keys)
+            keep = {k: state.info[k] for k in _KEPT_ACROSS_RESETS if k in state.info}
+            fresh = fresh.replace(info={**fresh.info, **keep, **extra})
+            return _select_per_env(done, fresh, step_all(None))
+
+        return jax.lax.cond(jnp.any(done), step_and_reset_finished, step_all, None)
 
 
 class VmapWrapper(Wrapper):
@@ -426,7 +477,10 @@ class VmapWrapper(Wrapper):
     batch_shape = property(lambda self: (self.num_envs,) + self.env.batch_shape)
 
     def _reset(self, key):
-        return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+        return self.reset_each(_keys_for_batch(key, (self.num_envs,)))
+
+    def reset_each(self, keys):
+        return jax.vmap(self.env.reset_each)(keys)
 
     def step(self, state, action):
         action = self.action_spec.check(action, self.batch_shape)
@@ -438,6 +492,7 @@ class VmapWrapper(Wrapper):
 
 def wrap_for_training(env: Env, num_envs: int | None = None, episode_length: int | None = None,
                       cached_reset: bool = False) -> Env:
-    """Episode statistics + truncation, delayed auto-reset, then an optional batch axis."""
-    wrapped = AutoResetWrapper(EpisodeWrapper(env, episode_length), cached=cached_reset)
-    return VmapWrapper(wrapped, num_envs) if num_envs is not None else wrapped
+    """Episode statistics + truncation, an optional batch axis, then delayed auto-reset."""
+    episodic = EpisodeWrapper(env, episode_length)
+    batched = VmapWrapper(episodic, num_envs) if num_envs is not None else episodic
+    return AutoResetWrapper(batched, cached=cached_reset)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from flax import struct
 
-from envs_mjx.core import (ActionSpec, Env, KeySpec, ObsSpec, VmapWrapper, image,
-                           initial_state, next_state, vector, wrap_for_training)
+from envs_mjx.core import (ActionSpec, AutoResetWrapper, Env, EpisodeWrapper, KeySpec, ObsSpec,
+                           VmapWrapper, image, initial_state, next_state, vector,
+                           wrap_for_training)
 
 
 @struct.dataclass
@@ -145,6 +146,25 @@ def test_cached_reset_is_opt_in_and_repeats_the_first_start():
     first_start, starts = episode_starts(cached_reset=True)
     for env_index, later in enumerate(starts):
         np.testing.assert_array_equal(later, first_start[env_index])
+
+
+def test_batch_level_auto_reset_equals_per_env_auto_reset_under_vmap():
+    """wrap_for_training resets finished envs of the batch behind one lax.cond; vmapping the
+    single-env wrapper instead must give the very same trajectories (keys included)."""
+    def inner():
+        return EpisodeWrapper(CountingEnv(terminate_at=2, episode_length=3))
+
+    per_env = VmapWrapper(AutoResetWrapper(inner()), 3)
+    batch_level = AutoResetWrapper(VmapWrapper(inner(), 3))
+    actions = jnp.zeros((9, 3, 1)).at[4, 1].set(1.0)   # one env also blows up once
+    for key in (KEY, jax.random.PRNGKey(1)):           # typed and raw uint32 keys
+        expected = rollout_fn(per_env)(key, actions)
+        got = rollout_fn(batch_level)(key, actions)
+        assert jax.tree.structure(got) == jax.tree.structure(expected)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(expected)):
+            if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+                a, b = jax.random.key_data(a), jax.random.key_data(b)
+            np.testing.assert_array_equal(a, b)
 
 
 def test_wrong_action_shape_is_rejected_at_trace_time_naming_both_shapes():
