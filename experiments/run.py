@@ -1,0 +1,350 @@
+"""Train one method on one task: ``python -m experiments.run --env=blind_cube``.
+
+Defaults come from the task's settings (``config.TASK_SETTINGS``: model size, train ratio, budget,
+replay size, envs, evaluation cadence). The resolved configuration is one tree of frozen
+dataclasses (:class:`Experiment`): ``run`` (the loop's :class:`RunConfig`), ``agent`` (the
+agent's ``AgentConfig``) and ``task`` (the env's own ``Config``). On top of the defaults, in
+order:
+
+1. ``--configs=a,b``: named blocks (:data:`BLOCKS`, e.g. ``debug``), applied left to right;
+2. ``--<group>.<field>=<value>`` dotted overrides, e.g. ``--agent.actor_opt.lr=1e-4``,
+   ``--run.num_envs=8``, ``--task.episode_length=50``, each parsed by its field's type;
+3. the plain flags ``--steps``, ``--eval_every``, ``--seeds``.
+
+The resolved tree is written to ``<logdir>/config.yaml``. Rerunning the same command (same
+logdir) resumes from the newest checkpoint. Bad input exits with code 2 naming the valid choices.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+import types
+import typing
+from typing import Any
+
+import yaml
+
+from envs_mjx import registry
+from scaffolder_jax import config as agent_config_lib
+from scaffolder_jax.loop import RunConfig
+
+# Named config blocks: top-level keys ("size", "method") and dotted overrides (values as text or
+# typed). ``debug`` makes everything tiny, for CPU smoke runs.
+BLOCKS: dict[str, dict[str, Any]] = {
+    "debug": {
+        "size": "debug",
+        "run.num_envs": 2, "run.train_ratio": 32, "run.replay_size": 2_000,
+        "run.eval_episodes": 2, "run.eval_every": 1_000, "run.chunk_steps": 32,
+        "run.save_every": 60.0,
+        "agent.batch_size": 4, "agent.batch_length": 8, "agent.imag_horizon": 4,
+        "agent.precision": "float32",
+    },
+}
+# Fields that may change between the original command and a resume of it.
+RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.eval_every", "run.video",
+                     "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
+                     "agent.budget", "logdir")
+
+
+class UsageError(Exception):
+    """Bad command-line input; reported with exit code 2."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    env: str
+    method: str
+    size: str
+    logdir: str
+    run: RunConfig
+    agent: Any      # scaffolder_jax.config.AgentConfig
+    task: Any       # the env's own Config dataclass
+
+
+# --------------------------------------------------------------------------------------------
+# Dotted overrides, parsed by field type
+# --------------------------------------------------------------------------------------------
+
+
+def _parse_bool(text: str) -> bool:
+    lowered = text.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"{text!r} is not a bool (use true/false)")
+
+
+def _parse_int(text: str) -> int:
+    try:
+        return int(text.replace("_", ""))
+    except ValueError:
+        value = float(text)            # accept 1e6
+        if not value.is_integer():
+            raise ValueError(f"{text!r} is not an integer") from None
+        return int(value)
+
+
+def parse_typed(text: str, hint):
+    """Parse ``text`` as a value of type ``hint`` (a resolved annotation)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and text.strip().lower() in ("none", "null"):
+            return None
+        errors = []
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return parse_typed(text, option)
+            except (ValueError, TypeError) as error:
+                errors.append(str(error))
+        raise ValueError(f"{text!r} matches none of {hint}: {'; '.join(errors)}")
+    if origin is typing.Literal:
+        if text not in [str(a) for a in args]:
+            raise ValueError(f"{text!r} is not one of {list(args)}")
+        return next(a for a in args if str(a) == text)
+    if origin is tuple or hint is tuple:
+        items = [item.strip() for item in text.split(",") if item.strip()]
+        element = args[0] if args else None
+        return tuple(parse_typed(item, element) if element else yaml.safe_load(item)
+                     for item in items)
+    if hint is bool:
+        return _parse_bool(text)
+    if hint is int:
+        return _parse_int(text)
+    if hint is float:
+        return float(text)
+    if hint is str:
+        return text
+    if hint is Any or hint is None:
+        # Untyped fields (e.g. key selections "target"/"full" or a list of keys): YAML.
+        return yaml.safe_load(text) if isinstance(text, str) else text
+    raise TypeError(f"cannot parse a value of type {hint}")
+
+
+def _field_hints(node) -> dict:
+    return typing.get_type_hints(type(node))
+
+
+def apply_dotted(tree, dotted: str, value):
+    """``tree`` with the field at ``dotted`` (e.g. ``agent.actor_opt.lr``) replaced. A string
+    value is parsed by the field's type; other values are used as they are."""
+    path = dotted.split(".")
+    node, nodes = tree, []
+    for depth, name in enumerate(path):
+        if not dataclasses.is_dataclass(node):
+            where = ".".join(path[:depth])
+            raise UsageError(f"override --{dotted}: {where} is a value, not a group of fields")
+        names = [f.name for f in dataclasses.fields(node)]
+        if name not in names:
+            where = ".".join(path[:depth]) or "the top level"
+            raise UsageError(f"override --{dotted}: unknown field {name!r} in {where}; valid "
+                             f"fields: {', '.join(names)}")
+        nodes.append(node)
+        node = getattr(node, name)
+    if dataclasses.is_dataclass(node):
+        names = ", ".join(f.name for f in dataclasses.fields(node))
+        raise UsageError(f"override --{dotted}: a group of fields, set one of: {names}")
+    if isinstance(value, str):
+        hint = _field_hints(nodes[-1])[path[-1]]
+        try:
+            value = parse_typed(value, hint)
+        except (ValueError, TypeError) as error:
+            raise UsageError(f"override --{dotted}={value}: {error}") from None
+    for parent, name in zip(reversed(nodes), reversed(path)):
+        value = dataclasses.replace(parent, **{name: value})
+    return value
+
+
+# --------------------------------------------------------------------------------------------
+# Resolving the experiment
+# --------------------------------------------------------------------------------------------
+
+
+def _task_run_config(env: str) -> RunConfig:
+    settings = agent_config_lib.TASK_SETTINGS[env]
+    return RunConfig(steps=settings.budget, num_envs=settings.num_envs,
+                     train_ratio=float(settings.train_ratio), replay_size=settings.replay_size,
+                     expl_until=settings.expl_until, eval_every=settings.eval_every,
+                     eval_episodes=settings.eval_episodes)
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``--seeds=4`` means seeds 0..3; ``--seeds=3,7`` means exactly those."""
+    try:
+        if "," in text:
+            seeds = tuple(_parse_int(s) for s in text.split(",") if s.strip())
+        else:
+            seeds = tuple(range(_parse_int(text)))
+    except ValueError:
+        raise UsageError(f"--seeds={text}: give a count (4) or a comma list (0,3,7)") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise UsageError(f"--seeds={text}: need at least one seed and no repeats")
+    return seeds
+
+
+def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experiment:
+    """The experiment tree from parsed flags and the ``(key, text)`` dotted overrides."""
+    if args.env not in agent_config_lib.TASK_SETTINGS:
+        raise UsageError(f"env {args.env!r} has no task settings in scaffolder_jax.config; "
+                         f"envs with settings: {', '.join(agent_config_lib.TASK_SETTINGS)}")
+    overrides: list[tuple[str, Any]] = []
+    top = {"size": None, "method": "scaffolder"}
+    for name in args.configs:
+        for key, value in BLOCKS[name].items():
+            if key in top:
+                top[key] = value
+            else:
+                overrides.append((key, value))
+    overrides += dotted
+    method = args.method or top["method"]
+    size = args.size or top["size"] or agent_config_lib.TASK_SETTINGS[args.env].size
+    try:
+        agent = agent_config_lib.make_agent_config(method, size, task=args.env)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    logdir = args.logdir or f"logs/{args.env}/{method}-{size}"
+    tree = Experiment(env=args.env, method=method, size=size, logdir=logdir,
+                      run=_task_run_config(args.env), agent=agent,
+                      task=registry.default_config(args.env))
+    for key, value in overrides:
+        if key.split(".")[0] not in ("run", "agent", "task"):
+            raise UsageError(f"override --{key}: overrides start with run., agent. or task.; "
+                             f"use --env/--method/--size/--logdir for the top-level choices")
+        tree = apply_dotted(tree, key, value)
+    plain = {"run.steps": args.steps, "run.eval_every": args.eval_every,
+             "run.seeds": parse_seeds(args.seeds) if args.seeds else None}
+    for key, value in plain.items():
+        if value is not None:
+            tree = apply_dotted(tree, key, value)
+    if not any(key == "agent.budget" for key, _ in overrides):
+        tree = apply_dotted(tree, "agent.budget", tree.run.steps)
+    try:
+        agent_config_lib.validate_method(tree.agent.method)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    return tree
+
+
+def to_plain(value):
+    """Dataclasses -> dicts, tuples -> lists (YAML-safe)."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (list, tuple)):
+        return [to_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: to_plain(v) for k, v in value.items()}
+    return value
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
+    """A logdir with checkpoints may only be resumed with the same config (up to
+    ``RESUMABLE_CHANGES``)."""
+    path = logdir / "config.yaml"
+    if not path.exists() or not (logdir / "checkpoints").exists():
+        return
+    old = _flatten(yaml.safe_load(path.read_text()) or {})
+    new = _flatten(to_plain(experiment))
+    changed = sorted(k for k in set(old) | set(new)
+                     if old.get(k) != new.get(k) and k not in RESUMABLE_CHANGES)
+    if changed:
+        details = "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed[:10])
+        raise UsageError(f"{logdir} holds a run with a different config ({details}); resume "
+                         f"with the original flags or choose another --logdir")
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    envs, methods = registry.list_envs(), list(agent_config_lib.METHODS)
+    sizes, blocks = list(agent_config_lib.SIZES), list(BLOCKS)
+    epilog = (f"envs: {', '.join(envs)}\nmethods: {', '.join(methods)}\n"
+              f"sizes: {', '.join(sizes)}\nconfig blocks: {', '.join(blocks)}\n"
+              "dotted overrides: --run.<field>=V, --agent.<group>.<field>=V, --task.<field>=V "
+              "(see the dataclasses in scaffolder_jax/loop.py, scaffolder_jax/config.py and the "
+              "env's Config)")
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.run", description="Train one method on one task.",
+        epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True, choices=envs, metavar="ENV",
+                        help="task id (listed below)")
+    parser.add_argument("--method", choices=methods, metavar="METHOD",
+                        help="method preset (default scaffolder)")
+    parser.add_argument("--size", choices=sizes, metavar="SIZE",
+                        help="model size (default: the task's)")
+    parser.add_argument("--seeds", help="number of seeds (4 = seeds 0..3) or a list (0,3,7)")
+    parser.add_argument("--steps", type=_parse_int, help="env-step budget (default: the task's)")
+    parser.add_argument("--eval_every", type=_parse_int, help="env steps between evaluations")
+    parser.add_argument("--logdir", help="output folder (default logs/<env>/<method>-<size>); "
+                                         "rerunning with the same one resumes")
+    parser.add_argument("--configs", default="", help="comma-separated config blocks")
+    return parser
+
+
+def parse_args(argv: list[str]) -> Experiment:
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    args.configs = [c for c in args.configs.replace(" ", ",").split(",") if c]
+    unknown_blocks = [c for c in args.configs if c not in BLOCKS]
+    if unknown_blocks:
+        parser.error(f"unknown config block(s) {unknown_blocks}; valid: {', '.join(BLOCKS)}")
+    dotted = []
+    for item in rest:
+        if not item.startswith("--") or "=" not in item or "." not in item.split("=")[0]:
+            parser.error(f"unrecognised argument {item!r}; dotted overrides look like "
+                         f"--agent.actor_opt.lr=1e-4")
+        key, value = item[2:].split("=", 1)
+        dotted.append((key, value))
+    try:
+        return resolve(args, dotted)
+    except UsageError as error:
+        parser.error(str(error))
+
+
+def build(experiment: Experiment):
+    """The loop's ``Setup`` for a resolved experiment (env, agent, schedule)."""
+    import envs_mjx
+    from scaffolder_jax import loop
+    from scaffolder_jax.agent import Agent
+
+    task = envs_mjx.make(experiment.env, **{
+        f.name: getattr(experiment.task, f.name) for f in dataclasses.fields(experiment.task)})
+    agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
+    return loop.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
+                           experiment.agent.batch_length)
+
+
+def main(argv: list[str] | None = None) -> int:
+    experiment = parse_args(sys.argv[1:] if argv is None else argv)
+    logdir = pathlib.Path(experiment.logdir)
+    try:
+        check_resume_config(logdir, experiment)
+    except UsageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    setup = build(experiment)
+    logdir.mkdir(parents=True, exist_ok=True)
+    (logdir / "config.yaml").write_text(yaml.safe_dump(to_plain(experiment), sort_keys=False))
+    from scaffolder_jax import loop
+
+    loop.train(setup, logdir)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

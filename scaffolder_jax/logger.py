@@ -1,0 +1,148 @@
+"""Host-side logging: ``metrics.jsonl``, ``scores.jsonl``, TensorBoard, progress lines, videos.
+
+Files under the logdir:
+- ``metrics.jsonl``: one line per chunk and seed: ``{"step", "seed", <metric>: value, ...}``.
+- ``scores.jsonl``: one line per evaluation, policy and seed: ``{"step", "seed", "policy",
+  "score", "return", "length", "episode_scores": [...]}`` (the mean over the eval episodes is
+  computed here explicitly, spec §5.5).
+- ``tb/seed_<k>/`` and ``tb/mean/``: TensorBoard events per seed and averaged over seeds.
+- ``videos/<policy>_<step>.gif``: evaluation videos (GIF: needs only Pillow).
+
+On resume the jsonl files are cut back to the checkpoint's step so that steps recomputed after
+the restore are not logged twice (TensorBoard files are append-only and keep both copies).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import sys
+import time
+
+import imageio
+import numpy as np
+
+
+def _jsonable(value):
+    if isinstance(value, (np.floating, float)):
+        value = float(value)
+        return value if math.isfinite(value) else str(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.ndarray):
+        return [_jsonable(v) for v in value.tolist()] if value.ndim else _jsonable(value.item())
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def truncate_jsonl(path: pathlib.Path, max_step: int) -> int:
+    """Drop lines whose ``step`` is above ``max_step``; return how many were dropped."""
+    if not path.exists():
+        return 0
+    lines = path.read_text().splitlines()
+    kept = [line for line in lines if line.strip() and json.loads(line)["step"] <= max_step]
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text("".join(line + "\n" for line in kept))
+    tmp.replace(path)
+    return len(lines) - len(kept)
+
+
+def read_jsonl(path: str | pathlib.Path) -> list[dict]:
+    return [json.loads(line) for line in pathlib.Path(path).read_text().splitlines() if line]
+
+
+class Logger:
+    def __init__(self, logdir: str | pathlib.Path, seeds: tuple[int, ...],
+                 tensorboard: bool = True, stream=sys.stdout):
+        self.logdir = pathlib.Path(logdir)
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        self.seeds = tuple(seeds)
+        self.stream = stream
+        self._writers = {}
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            names = [f"seed_{s}" for s in self.seeds] + ["mean"]
+            self._writers = {n: SummaryWriter(str(self.logdir / "tb" / n)) for n in names}
+
+    # -- resume ---------------------------------------------------------------------------
+
+    def truncate_after(self, step: int) -> None:
+        for name in ("metrics.jsonl", "scores.jsonl"):
+            dropped = truncate_jsonl(self.logdir / name, step)
+            if dropped:
+                self.print(f"resume: dropped {dropped} line(s) of {name} after step {step}")
+
+    # -- records --------------------------------------------------------------------------
+
+    def _append(self, name: str, records: list[dict]) -> None:
+        with open(self.logdir / name, "a") as f:
+            for record in records:
+                f.write(json.dumps({k: _jsonable(v) for k, v in record.items()}) + "\n")
+
+    def _scalars(self, step: int, per_seed: list[dict], prefix: str = "") -> None:
+        if not self._writers:
+            return
+        for seed, values in zip(self.seeds, per_seed):
+            for key, value in values.items():
+                self._writers[f"seed_{seed}"].add_scalar(prefix + key, float(value), step)
+        keys = dict.fromkeys(key for values in per_seed for key in values)
+        for key in keys:  # the mean over the seeds that report the key this time
+            mean = float(np.mean([float(v[key]) for v in per_seed if key in v]))
+            self._writers["mean"].add_scalar(prefix + key, mean, step)
+
+    def write_metrics(self, step: int, per_seed: list[dict]) -> None:
+        """``per_seed[k]``: flat dict of floats for ``seeds[k]``."""
+        self._append("metrics.jsonl", [{"step": step, "seed": seed, **values}
+                                       for seed, values in zip(self.seeds, per_seed)])
+        self._scalars(step, per_seed)
+
+    def write_scores(self, step: int, policy: str, per_seed: list[dict]) -> None:
+        """``per_seed[k]``: ``{"score": (E,), "return": (E,), "length": (E,)}`` per episode."""
+        records, means = [], []
+        for seed, episodes in zip(self.seeds, per_seed):
+            mean = {key: float(np.mean(episodes[key])) for key in ("score", "return", "length")}
+            records.append({"step": step, "seed": seed, "policy": policy, **mean,
+                            "episode_scores": np.asarray(episodes["score"])})
+            means.append(mean)
+        self._append("scores.jsonl", records)
+        prefix = "eval_episode/" if policy == "target" else f"{policy}_eval_episode/"
+        self._scalars(step, means, prefix)
+
+    def write_video(self, name: str, step: int, frames: np.ndarray, fps: int = 20) -> str:
+        """``frames``: (T, H, W, 3) uint8. Returns the file written."""
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise ValueError(f"video frames must be uint8 (T, H, W, 3), got {frames.dtype}"
+                             f"{list(frames.shape)}")
+        path = self.logdir / "videos" / f"{name}_{step:09d}.gif"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        imageio.mimsave(path, list(frames), duration=1000.0 / fps, loop=0)
+        return str(path)
+
+    # -- console --------------------------------------------------------------------------
+
+    def print(self, message: str) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        print(f"[{stamp}] {message}", file=self.stream, flush=True)
+
+    def flush(self) -> None:
+        for writer in self._writers.values():
+            writer.flush()
+
+    def close(self) -> None:
+        for writer in self._writers.values():
+            writer.close()
+        self._writers = {}
+
+
+def progress_line(step: int, budget: int, updates: int, env_rate: float, update_rate: float,
+                  extra: dict | None = None) -> str:
+    """``step 12,000/250,000 (4.8%) | updates 5,000 | 1,234 env steps/s | 456 updates/s``."""
+    parts = [f"step {step:,}/{budget:,} ({100.0 * step / max(budget, 1):.1f}%)",
+             f"updates {updates:,}", f"{env_rate:,.0f} env steps/s",
+             f"{update_rate:,.1f} updates/s"]
+    parts += [f"{key} {value}" for key, value in (extra or {}).items()]
+    return " | ".join(parts)

@@ -1,0 +1,608 @@
+"""The fused on-device training loop: collection, replay, updates and evaluation as jitted scans.
+
+One ``RunState`` pytree holds everything a run changes: the agent's train state, the batched env
+state, the acting carry, the per-env policy flag, the replay, the rng and integer counters.
+Independent seeds are its leading axis on every leaf (``jax.vmap`` over seeds), so a later change
+can shard that axis over a ``jax.sharding.Mesh`` without touching the functions below.
+
+One chunk (``make_train_chunk``) is, per seed::
+
+    scan over iterations:
+        collect: scan over K batched env steps (act with pi+ or pi- per env, insert, env.step)
+        learn:   scan over U updates (sample B windows of T steps, Agent.update)
+
+K and U follow the train ratio exactly (spec §5.3): replayed steps per env step
+``U * B * T / (K * N) == train_ratio`` with the smallest integer K (``make_schedule``). Before the
+first chunk a prefill with uniformly random actions fills the replay with at least ``B * T``
+windows; prefill steps count toward the budget but not toward the train-ratio phase.
+
+Collection (spec §5.1-5.2): every env step yields one transition ``o_t, a_t, r_t, flags``; at an
+``is_last`` step the action is not executed (delayed auto-reset) and a zero action is stored. Each
+env carries a flag ``explore`` (True: pi+ drives its current episode) that flips at each of its
+episode ends; even env indices start with pi+. ``expl_until`` forces pi+ everywhere before that
+many env steps. Presets without pi+ collect with pi- only.
+
+The host loop (``train``) only starts the run, logs, evaluates, checkpoints and prints progress
+between chunks; no host sync happens inside a chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fractions
+import functools
+import math
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs_mjx import core
+from scaffolder_jax import replay as replay_lib
+
+COUNTERS = ("env_steps", "updates", "prefill_steps", "explore_steps", "target_steps",
+            "explore_episodes", "target_episodes", "nonfinite", "nonfinite_streak",
+            "nonfinite_max_streak")
+POLICIES = ("explore", "target")
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration and schedule
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Run-level settings (the task's values from ``config.TASK_SETTINGS`` by default)."""
+
+    steps: int = 250_000                 # budget: every collected env step, prefill included
+    num_envs: int = 4
+    train_ratio: float = 512.0           # replayed steps per env step
+    replay_size: int = 1_000_000         # windows (= steps) over all envs; capped by the budget
+    expl_until: int = 0                  # pi+ collects everywhere before this many env steps
+    eval_every: int = 15_000             # env steps between evaluations
+    eval_episodes: int = 15
+    eval_initial: bool = True            # evaluate once before training
+    save_every: float = 900.0            # seconds between checkpoints (and one at the end)
+    chunk_steps: int = 4096              # env steps per jitted chunk (whole iterations)
+    max_nonfinite_streak: int = 10       # stop after this many consecutive non-finite updates
+    seeds: tuple[int, ...] = (0,)
+    video: bool = True                   # evaluation videos where the env can render
+    video_fps: int = 20
+    memory_fraction: float = 0.9         # share of device memory the run may plan to use
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    num_envs: int
+    batch_size: int
+    batch_length: int
+    steps_per_iter: int      # K batched env steps per iteration
+    updates_per_iter: int    # U updates per iteration
+    iters_per_chunk: int
+    prefill_steps: int       # batched env steps of random prefill
+    capacity: int            # replay steps per env
+
+    @property
+    def chunk_env_steps(self) -> int:
+        return self.iters_per_chunk * self.steps_per_iter * self.num_envs
+
+    @property
+    def chunk_updates(self) -> int:
+        return self.iters_per_chunk * self.updates_per_iter
+
+    @property
+    def train_ratio(self) -> fractions.Fraction:
+        replayed = self.updates_per_iter * self.batch_size * self.batch_length
+        return fractions.Fraction(replayed, self.steps_per_iter * self.num_envs)
+
+
+def make_schedule(run: RunConfig, batch_size: int, batch_length: int) -> Schedule:
+    """K = the smallest number of batched env steps for which N*K*ratio/(B*T) updates is a whole
+    number U (spec §5.3: ratio 512, 4 envs -> K=1, U=2; ratio 16 -> K=16, U=1)."""
+    if run.train_ratio <= 0:
+        raise ValueError(f"train_ratio must be > 0 (replayed steps per env step), got "
+                         f"{run.train_ratio}")
+    ratio = fractions.Fraction(run.train_ratio).limit_denominator(1000)
+    per_batched_step = run.num_envs * ratio / (batch_size * batch_length)
+    steps, updates = per_batched_step.denominator, per_batched_step.numerator
+    iters = max(1, run.chunk_steps // (steps * run.num_envs))
+    # Prefill until the replay holds B*T windows: N * (filled - T + 1) >= B*T.
+    prefill = batch_length - 1 + -(-batch_size * batch_length // run.num_envs)
+    capacity = replay_lib.capacity_per_env(run.replay_size, run.steps, run.num_envs)
+    if capacity < prefill:
+        raise ValueError(
+            f"the replay holds {capacity} steps per env (min(replay_size={run.replay_size}, "
+            f"steps={run.steps}) / num_envs={run.num_envs}) but the prefill needs {prefill} "
+            f"(batch_length - 1 + batch_size*batch_length/num_envs); raise replay_size/steps")
+    return Schedule(run.num_envs, batch_size, batch_length, steps, updates, iters, prefill,
+                    capacity)
+
+
+# --------------------------------------------------------------------------------------------
+# State
+# --------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class RunState:
+    agent: Any                 # the agent's TrainState
+    env: core.EnvState         # (num_envs, ...)
+    carry: Any                 # the agent's acting carry for num_envs
+    explore: jax.Array         # (num_envs,) bool: pi+ drives this env's current episode
+    replay: replay_lib.Replay
+    rng: jax.Array
+    counters: dict             # int32 scalars, see COUNTERS
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Setup:
+    """Everything static about a run: the wrapped envs, the agent, the configs, the schedule."""
+
+    task: core.Env
+    agent: Any
+    run: RunConfig
+    schedule: Schedule
+    train_env: core.Env
+    eval_env: core.Env
+
+
+def make_setup(task: core.Env, agent, run: RunConfig, batch_size: int,
+               batch_length: int) -> Setup:
+    """``task``: an unwrapped env (``envs_mjx.make(name)``); ``agent``: an ``Agent``."""
+    schedule = make_schedule(run, batch_size, batch_length)
+    if run.eval_episodes < 1:
+        raise ValueError(f"eval_episodes must be >= 1, got {run.eval_episodes}")
+    return Setup(task=task, agent=agent, run=run, schedule=schedule,
+                 train_env=core.wrap_for_training(task, run.num_envs),
+                 eval_env=core.wrap_for_training(task, run.eval_episodes))
+
+
+def _init_one(setup: Setup, key: jax.Array) -> RunState:
+    agent_key, env_key, rng = jax.random.split(key, 3)
+    num_envs = setup.schedule.num_envs
+    explores = setup.agent.has_explore_policy
+    return RunState(
+        agent=setup.agent.init(agent_key),
+        env=setup.train_env.reset(env_key),
+        carry=setup.agent.initial_carry(num_envs),
+        explore=(jnp.arange(num_envs) % 2 == 0) & explores,
+        replay=replay_lib.init(setup.task.obs_spec, setup.task.action_spec, num_envs,
+                               setup.schedule.capacity),
+        rng=rng,
+        counters={name: jnp.zeros((), jnp.int32) for name in COUNTERS})
+
+
+def seed_keys(seeds) -> jax.Array:
+    return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+
+
+def init_run_state(setup: Setup, seeds=None) -> RunState:
+    """A fresh ``RunState`` with a leading seed axis (default: ``setup.run.seeds``)."""
+    keys = seed_keys(setup.run.seeds if seeds is None else seeds)
+    return jax.jit(jax.vmap(functools.partial(_init_one, setup)))(keys)
+
+
+def abstract_run_state(setup: Setup, seeds=None):
+    keys = seed_keys(setup.run.seeds if seeds is None else seeds)
+    return jax.eval_shape(jax.vmap(functools.partial(_init_one, setup)), keys)
+
+
+# --------------------------------------------------------------------------------------------
+# Collection
+# --------------------------------------------------------------------------------------------
+
+
+def _transition(setup: Setup, env_state: core.EnvState, action: jax.Array) -> dict:
+    """The stored step: o_t (spec keys only), a_t (zero at is_last), r_t and the flags."""
+    is_last = env_state.is_last
+    obs = {stream: {key: env_state.obs[stream][key] for key in setup.task.obs_spec.stream(stream)}
+           for stream in core.STREAMS}
+    return {"obs": obs, "action": jnp.where(is_last[:, None], 0.0, action),
+            "reward": env_state.reward, "is_first": env_state.is_first, "is_last": is_last,
+            "is_terminal": env_state.is_terminal}
+
+
+def _episode_stats(env_state: core.EnvState, use_explore: jax.Array) -> dict:
+    """Sums and counts of the episodes that end at this step, split by the collecting policy."""
+    done = env_state.is_last
+    last = env_state.info["last_episode"]
+    stats = {}
+    for policy, mask in (("explore", done & use_explore), ("target", done & ~use_explore)):
+        stats[f"{policy}/episodes"] = jnp.sum(mask).astype(jnp.float32)
+        for key in ("return", "score", "length"):
+            value = jnp.asarray(last[key], jnp.float32)
+            stats[f"{policy}/{key}_sum"] = jnp.sum(jnp.where(mask, value, 0.0))
+    return stats
+
+
+def _advance(setup: Setup, state: RunState, transition: dict, rng: jax.Array) -> RunState:
+    """Insert the transition, step the envs, count the env steps."""
+    counters = dict(state.counters)
+    counters["env_steps"] = counters["env_steps"] + setup.schedule.num_envs
+    return state.replace(env=setup.train_env.step(state.env, transition["action"]),
+                         replay=replay_lib.insert(state.replay, transition), rng=rng,
+                         counters=counters)
+
+
+def _policy_step(setup: Setup, state: RunState, _) -> tuple[RunState, dict]:
+    rng, key = jax.random.split(state.rng)
+    env_state, counters = state.env, state.counters
+    explores = setup.agent.has_explore_policy
+    forced = explores & (counters["env_steps"] < setup.run.expl_until)
+    use_explore = state.explore | forced
+    carry, action = setup.agent.act(state.agent, state.carry, env_state.obs, env_state.is_first,
+                                    key, use_explore, counters["env_steps"])
+    transition = _transition(setup, env_state, action)
+    stats = _episode_stats(env_state, use_explore)
+    done = env_state.is_last
+    counters = dict(counters)
+    for policy, mask in (("explore", use_explore), ("target", ~use_explore)):
+        counters[f"{policy}_steps"] += jnp.sum(mask).astype(jnp.int32)
+        counters[f"{policy}_episodes"] += jnp.sum(done & mask).astype(jnp.int32)
+    # The flag flips when an episode ends, so the next episode of this env uses the other actor.
+    explore = jnp.where(done, ~state.explore, state.explore) & explores
+    state = state.replace(carry=carry, explore=explore, counters=counters)
+    return _advance(setup, state, transition, rng), stats
+
+
+def _random_step(setup: Setup, state: RunState, _) -> tuple[RunState, None]:
+    rng, key = jax.random.split(state.rng)
+    action = setup.task.action_spec.sample(key, (setup.schedule.num_envs,))
+    counters = dict(state.counters)
+    counters["prefill_steps"] = counters["prefill_steps"] + setup.schedule.num_envs
+    state = state.replace(counters=counters)
+    return _advance(setup, state, _transition(setup, state.env, action), rng), None
+
+
+def _prefill_one(setup: Setup, state: RunState) -> RunState:
+    step = functools.partial(_random_step, setup)
+    state, _ = jax.lax.scan(step, state, None, length=setup.schedule.prefill_steps)
+    return state
+
+
+def make_prefill(setup: Setup):
+    """jit(vmap over seeds) of the random-action prefill (spec §5.3 step 1)."""
+    return jax.jit(jax.vmap(functools.partial(_prefill_one, setup)), donate_argnums=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Learning and the chunk
+# --------------------------------------------------------------------------------------------
+
+
+def _update_step(setup: Setup, state: RunState, _) -> tuple[RunState, dict]:
+    rng, sample_key, update_key = jax.random.split(state.rng, 3)
+    schedule = setup.schedule
+    batch = replay_lib.sample(state.replay, sample_key, schedule.batch_size,
+                              schedule.batch_length)
+    agent_state, metrics = setup.agent.update(state.agent, batch, update_key,
+                                              state.counters["env_steps"])
+    if "nonfinite" not in metrics:
+        raise KeyError(f"Agent.update metrics must contain 'nonfinite'; got {sorted(metrics)}")
+    nonfinite = metrics["nonfinite"] > 0
+    counters = dict(state.counters)
+    counters["updates"] += 1
+    counters["nonfinite"] += nonfinite.astype(jnp.int32)
+    counters["nonfinite_streak"] = jnp.where(nonfinite, counters["nonfinite_streak"] + 1, 0)
+    counters["nonfinite_max_streak"] = jnp.maximum(counters["nonfinite_max_streak"],
+                                                   counters["nonfinite_streak"])
+    metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
+    return state.replace(agent=agent_state, rng=rng, counters=counters), metrics
+
+
+def _iteration(setup: Setup, state: RunState, _) -> tuple[RunState, tuple[dict, dict]]:
+    schedule = setup.schedule
+    state, stats = jax.lax.scan(functools.partial(_policy_step, setup), state, None,
+                                length=schedule.steps_per_iter)
+    state, metrics = jax.lax.scan(functools.partial(_update_step, setup), state, None,
+                                  length=schedule.updates_per_iter)
+    return state, (jax.tree.map(jnp.sum, stats), metrics)
+
+
+def _chunk_one(setup: Setup, state: RunState) -> tuple[RunState, dict]:
+    state, (stats, metrics) = jax.lax.scan(functools.partial(_iteration, setup), state, None,
+                                           length=setup.schedule.iters_per_chunk)
+    # metrics: (iters, U) per key -> mean over the chunk's updates; stats: summed episodes.
+    out = {key: jnp.mean(value) for key, value in metrics.items()}
+    out.update({f"collect/{key}": jnp.sum(value) for key, value in stats.items()})
+    return state, out
+
+
+def make_train_chunk(setup: Setup):
+    """jit(vmap over seeds) of one chunk: ``chunk(state) -> (state, outputs)``; the state is
+    donated. ``outputs`` holds, per seed, the mean of every update metric over the chunk and
+    ``collect/<policy>/{episodes, return_sum, score_sum, length_sum}``."""
+    return jax.jit(jax.vmap(functools.partial(_chunk_one, setup)), donate_argnums=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation
+# --------------------------------------------------------------------------------------------
+
+
+def _eval_rollout(setup: Setup, agent_state, key: jax.Array, env_step: jax.Array, policy: str,
+                  record: bool):
+    """``eval_episodes`` parallel envs, one episode each (the first one to end is kept).
+    Returns per-episode score/return/length and, if ``record``, env 0's states over time."""
+    env, agent = setup.eval_env, setup.agent
+    episodes = setup.run.eval_episodes
+    reset_key, key = jax.random.split(key)
+    zeros = jnp.zeros((episodes,), jnp.float32)
+    init = (env.reset(reset_key), agent.initial_carry(episodes), key,
+            jnp.zeros((episodes,), bool), {"score": zeros, "return": zeros, "length": zeros})
+
+    def step(carry, _):
+        env_state, agent_carry, key, finished, result = carry
+        key, act_key = jax.random.split(key)
+        agent_carry, action = agent.act(agent_state, agent_carry, env_state.obs,
+                                        env_state.is_first, act_key, policy, env_step)
+        frame = jax.tree.map(lambda x: x[0], env_state) if record else None
+        visible = ~finished[0]
+        env_state = env.step(env_state, action)
+        ended = env_state.info["episode_done"] & ~finished
+        last = env_state.info["last_episode"]
+        result = {k: jnp.where(ended, jnp.asarray(last[k], jnp.float32), v)
+                  for k, v in result.items()}
+        return (env_state, agent_carry, key, finished | ended, result), (frame, visible)
+
+    # episode_length steps end every episode (truncation at the latest).
+    (_, _, _, _, result), (frames, visible) = jax.lax.scan(step, init, None,
+                                                           length=env.episode_length)
+    return result, (frames, visible)
+
+
+def eval_policies(setup: Setup) -> tuple[str, ...]:
+    """"target" (what the preset deploys, ``policy="eval"``) and, where it exists, "explore"."""
+    return ("target", "explore") if setup.agent.has_explore_policy else ("target",)
+
+
+def should_record(setup: Setup) -> bool:
+    return bool(setup.run.video and setup.task.can_render)
+
+
+def _evaluate_one(setup: Setup, agent_state, key, env_step):
+    results, frames = {}, None
+    for index, policy in enumerate(eval_policies(setup)):
+        record = should_record(setup) and policy == "target"
+        agent_policy = "eval" if policy == "target" else "explore"
+        results[policy], recorded = _eval_rollout(setup, agent_state, jax.random.fold_in(
+            key, index), env_step, agent_policy, record)
+        if record:
+            frames = recorded
+    return results, frames
+
+
+def make_evaluate(setup: Setup):
+    """jit(vmap over seeds): ``evaluate(agent_states, keys, env_step) -> (results, frames)``;
+    ``results[policy][k]``: (seeds, eval_episodes); ``frames``: env 0's states and a visibility
+    mask (until its first episode ends) when videos are recorded, else None."""
+    return jax.jit(jax.vmap(functools.partial(_evaluate_one, setup), in_axes=(0, 0, None)))
+
+
+def eval_keys(seeds, env_step: int) -> jax.Array:
+    """Evaluation keys derived from the seed and the step, so evaluation never consumes the
+    training rng (a resumed run trains bit-identically whether or not it evaluated)."""
+    return jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, 0x5EED), env_step))(
+        seed_keys(seeds))
+
+
+def make_render(setup: Setup):
+    return jax.jit(jax.vmap(setup.task.render))
+
+
+# --------------------------------------------------------------------------------------------
+# Device memory
+# --------------------------------------------------------------------------------------------
+
+
+def tree_bytes(tree) -> int:
+    return int(sum(math.prod(x.shape) * np.dtype(x.dtype).itemsize
+                   for x in jax.tree.leaves(tree)))
+
+
+def memory_plan(abstract_state: RunState, compiled_chunk=None) -> dict:
+    """Bytes of the run state (replay and agent separately) and of the chunk's temporaries."""
+    plan = {"replay": tree_bytes(abstract_state.replay), "agent": tree_bytes(abstract_state.agent),
+            "state": tree_bytes(abstract_state), "temp": 0}
+    if compiled_chunk is not None:
+        analysis = compiled_chunk.memory_analysis()
+        plan["temp"] = int(getattr(analysis, "temp_size_in_bytes", 0) or 0)
+    plan["total"] = plan["state"] + plan["temp"]
+    return plan
+
+
+def device_memory_limit(device=None) -> int | None:
+    """Bytes the device may allocate, or None where the backend does not say (CPU)."""
+    device = device or jax.devices()[0]
+    try:
+        stats = device.memory_stats()
+    except Exception:  # noqa: BLE001 - some backends raise instead of returning None
+        return None
+    return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
+
+
+def check_memory(plan: dict, limit: int | None, fraction: float = 0.9) -> None:
+    """Raise MemoryError naming the bytes needed if the planned run does not fit."""
+    if limit is None:
+        return
+    if plan["total"] > fraction * limit:
+        rest = plan["state"] - plan["replay"] - plan["agent"]
+        raise MemoryError(
+            f"the run needs {plan['total']:,} bytes of device memory (replay {plan['replay']:,}, "
+            f"agent {plan['agent']:,}, rest of the state {rest:,}, chunk temporaries "
+            f"{plan['temp']:,}) but the device allows {limit:,} bytes (x {fraction} usable); "
+            f"lower --run.replay_size, --seeds, the model size or --run.num_envs")
+
+
+# --------------------------------------------------------------------------------------------
+# Host loop
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Compiled:
+    prefill: Any
+    chunk: Any
+    evaluate: Any
+    render: Any
+    seconds: dict
+
+
+def compile_run(setup: Setup, abstract_state: RunState) -> Compiled:
+    """Compile prefill, chunk and evaluation ahead of time (timed separately from training)."""
+    seconds = {}
+    start = time.perf_counter()
+    chunk = make_train_chunk(setup).lower(abstract_state).compile()
+    seconds["chunk"] = time.perf_counter() - start
+    start = time.perf_counter()
+    prefill = make_prefill(setup).lower(abstract_state).compile()
+    seconds["prefill"] = time.perf_counter() - start
+    start = time.perf_counter()
+    keys = jax.ShapeDtypeStruct((len(setup.run.seeds), 2), jnp.uint32)
+    step = jax.ShapeDtypeStruct((), jnp.int32)
+    evaluate = make_evaluate(setup).lower(abstract_state.agent, keys, step).compile()
+    seconds["evaluate"] = time.perf_counter() - start
+    render = make_render(setup) if should_record(setup) else None
+    return Compiled(prefill, chunk, evaluate, render, seconds)
+
+
+def host_counters(state: RunState) -> dict:
+    """Counters of every seed as numpy arrays (one small device-to-host copy)."""
+    return {k: np.asarray(v) for k, v in jax.device_get(state.counters).items()}
+
+
+def chunk_records(outputs: dict, counters: dict) -> list[dict]:
+    """Per-seed flat records: update-metric means, training-episode means per policy (only
+    where episodes ended in the chunk) and the cumulative counters."""
+    outputs = jax.device_get(outputs)
+    records = []
+    for seed_index in range(len(next(iter(counters.values())))):
+        record = {}
+        for key, value in outputs.items():
+            if not key.startswith("collect/"):
+                record[key] = float(value[seed_index])
+        for policy in POLICIES:
+            episodes = float(outputs[f"collect/{policy}/episodes"][seed_index])
+            record[f"train/{policy}/episodes"] = episodes
+            for stat in ("return", "score", "length"):
+                if episodes > 0:
+                    total = float(outputs[f"collect/{policy}/{stat}_sum"][seed_index])
+                    record[f"train/{policy}/{stat}"] = total / episodes
+        record.update({f"counters/{k}": int(v[seed_index]) for k, v in counters.items()})
+        records.append(record)
+    return records
+
+
+def check_nonfinite(counters: dict, run: RunConfig, logger) -> None:
+    """Report non-finite updates; stop with an error after too many in a row."""
+    total = counters["nonfinite"]
+    if total.any():
+        logger.print(f"warning: non-finite updates so far per seed: {total.tolist()} (the agent "
+                     f"kept its previous parameters for those updates)")
+    streak = counters["nonfinite_max_streak"]
+    limit = run.max_nonfinite_streak
+    if limit > 0 and streak.max() >= limit:
+        bad = [s for s, n in zip(run.seeds, streak) if n >= limit]
+        raise FloatingPointError(
+            f"seed(s) {bad}: {int(streak.max())} consecutive non-finite updates (limit "
+            f"run.max_nonfinite_streak={limit}) at env step {int(counters['env_steps'][0])}; "
+            f"stopping. Resume from the last checkpoint with a lower learning rate or float32 "
+            f"precision, or set --run.max_nonfinite_streak=0 to never stop.")
+
+
+def run_evaluation(setup: Setup, compiled: Compiled, state: RunState, logger) -> dict:
+    """Evaluate every seed, write scores.jsonl (and a video of seed 0); returns the results."""
+    step = int(host_counters(state)["env_steps"][0])
+    keys = eval_keys(setup.run.seeds, step)
+    results, frames = compiled.evaluate(state.agent, keys, jnp.asarray(step, jnp.int32))
+    results = jax.device_get(results)
+    for policy, values in results.items():
+        per_seed = [{k: v[i] for k, v in values.items()} for i in range(len(setup.run.seeds))]
+        logger.write_scores(step, policy, per_seed)
+    summary = {p: float(np.mean(v["score"])) for p, v in results.items()}
+    logger.print(f"eval at step {step:,}: " + ", ".join(
+        f"{p} score {s:.3f}" for p, s in summary.items()))
+    if frames is not None:
+        states, visible = frames
+        first_seed = jax.tree.map(lambda x: x[0], states)
+        rgb = np.asarray(compiled.render(first_seed))[np.asarray(visible[0])]
+        logger.write_video("eval_target", step, rgb, setup.run.video_fps)
+    return results
+
+
+def _restore_or_init(setup: Setup, checkpointer, abstract_state, logger) -> RunState:
+    latest = checkpointer.latest_step()
+    if latest is None:
+        return init_run_state(setup)
+    logger.print(f"resuming from the checkpoint at env step {latest:,}")
+    logger.truncate_after(latest)
+    return checkpointer.restore(abstract_state, latest)
+
+
+def train(setup: Setup, logdir, logger=None) -> RunState:
+    """Run (or resume) training until ``run.steps`` env steps; returns the final run state.
+
+    Rerunning with the same logdir resumes from the newest checkpoint in ``logdir/checkpoints``.
+    """
+    from scaffolder_jax.checkpoint import Checkpointer
+    from scaffolder_jax.logger import Logger, progress_line
+
+    run, schedule = setup.run, setup.schedule
+    logdir = pathlib.Path(logdir)
+    logger = logger or Logger(logdir, run.seeds)
+    abstract = abstract_run_state(setup)
+    compiled = compile_run(setup, abstract)
+    logger.print("compile seconds (time to first chunk): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in compiled.seconds.items()))
+    plan = memory_plan(abstract, compiled.chunk)
+    check_memory(plan, device_memory_limit(), run.memory_fraction)
+    logger.print(f"device memory plan: state {plan['state']:,} B (replay {plan['replay']:,} B), "
+                 f"chunk temporaries {plan['temp']:,} B; schedule {schedule}")
+    checkpointer = Checkpointer(logdir / "checkpoints")
+    state = _restore_or_init(setup, checkpointer, abstract, logger)
+    counters = host_counters(state)
+    start_step = evaluated_at = int(counters["env_steps"][0])
+    if start_step >= run.steps:
+        logger.print(f"the run in {logdir} is already complete ({start_step:,} env steps)")
+        checkpointer.close()
+        return state
+    if start_step == 0 and run.eval_initial:
+        run_evaluation(setup, compiled, state, logger)
+    if counters["prefill_steps"][0] == 0:
+        state = compiled.prefill(state)
+        counters = host_counters(state)
+    next_eval = (int(counters["env_steps"][0]) // run.eval_every + 1) * run.eval_every
+    last_save = time.monotonic()
+    while int(counters["env_steps"][0]) < run.steps:
+        start = time.perf_counter()
+        state, outputs = compiled.chunk(state)
+        counters = host_counters(state)  # waits for the chunk
+        seconds = time.perf_counter() - start
+        step = int(counters["env_steps"][0])
+        records = chunk_records(outputs, counters)
+        rates = {"perf/env_steps_per_s": schedule.chunk_env_steps / seconds,
+                 "perf/updates_per_s": schedule.chunk_updates / seconds}
+        logger.write_metrics(step, [{**r, **rates} for r in records])
+        logger.print(progress_line(step, run.steps, int(counters["updates"][0]),
+                                   rates["perf/env_steps_per_s"], rates["perf/updates_per_s"],
+                                   {"nonfinite": int(counters["nonfinite"].sum())}))
+        check_nonfinite(counters, run, logger)
+        if step >= next_eval:
+            run_evaluation(setup, compiled, state, logger)
+            evaluated_at, next_eval = step, (step // run.eval_every + 1) * run.eval_every
+        if time.monotonic() - last_save >= run.save_every:
+            checkpointer.save(step, state)
+            last_save = time.monotonic()
+    step = int(counters["env_steps"][0])
+    if evaluated_at != step:
+        run_evaluation(setup, compiled, state, logger)
+    if checkpointer.latest_step() != step:
+        checkpointer.save(step, state)
+    logger.flush()
+    checkpointer.close()
+    return state
