@@ -335,8 +335,8 @@ class EpisodeWrapper(Wrapper):
     ``info["episode"]`` holds the running episode (return, length, per-metric sum and max);
     ``info["episode_done"]`` is set on the step that ends an episode, and then
     ``info["last_episode"]`` holds that episode's statistics and its ``score``.
-    Non-finite observations or rewards (exploding physics) end the episode by truncation, with
-    zeroed observations and reward, so one bad world cannot poison a batch or the replay;
+    Non-finite observations, rewards or ``info["sim_state"]`` (exploding physics) end the episode
+    by truncation, with those zeroed, so one bad world cannot poison a batch or the replay;
     ``info["unstable"]`` flags it and ``info["unstable_count"]`` counts such episodes.
     """
 
@@ -359,9 +359,15 @@ class EpisodeWrapper(Wrapper):
 
     def _step(self, state, action):
         nxt = self.env.step(state, action)
-        finite = _all_finite((nxt.obs, nxt.reward))
+        sim_state = {k: nxt.info[k] for k in ("sim_state",) if k in nxt.info}
+        finite = _all_finite((nxt.obs, nxt.reward, sim_state))
         unstable = ~finite
-        obs = jax.tree.map(lambda x: jnp.where(finite, x, jnp.zeros_like(x)), nxt.obs)
+
+        def zero_if_unstable(x):
+            return jnp.where(finite, x, jnp.zeros_like(x))
+
+        obs = jax.tree.map(zero_if_unstable, nxt.obs)
+        sim_state = jax.tree.map(zero_if_unstable, sim_state)
         reward = jnp.where(finite, nxt.reward, 0.0)
         metrics = {k: jnp.where(jnp.isfinite(v), v, 0.0) for k, v in nxt.metrics.items()}
         steps = state.info["step"] + 1
@@ -379,7 +385,7 @@ class EpisodeWrapper(Wrapper):
         episode["score"] = jnp.asarray(self.env.score(episode), jnp.float32)
         last = jax.tree.map(lambda new, old: jnp.where(done, new, old), episode,
                             state.info["last_episode"])
-        info = {**nxt.info, "step": steps, "episode": episode, "last_episode": last,
+        info = {**nxt.info, **sim_state, "step": steps, "episode": episode, "last_episode": last,
                 "episode_done": done, "unstable": unstable,
                 "unstable_count": state.info["unstable_count"] + unstable.astype(jnp.int32)}
         return nxt.replace(obs=obs, reward=reward, terminated=terminated, truncated=truncated,

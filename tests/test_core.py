@@ -33,9 +33,14 @@ class CountingEnv(Env):
         return {"target": {"count": physics.count[None].astype(jnp.float32)},
                 "privileged": {"start": physics.start[None]}}
 
+    @staticmethod
+    def _sim_state(physics):
+        return jnp.stack([physics.count.astype(jnp.float32), physics.start])
+
     def _reset(self, key):
         physics = Counter(jnp.zeros((), jnp.int32), jax.random.uniform(key, (), jnp.float32, 0, 1e3))
-        return initial_state(physics, self._obs(physics), info={}, metrics={"at_two": 0.0})
+        return initial_state(physics, self._obs(physics), info={"sim_state": self._sim_state(physics)},
+                             metrics={"at_two": 0.0})
 
     def _step(self, state, action):
         physics = state.physics.replace(count=state.physics.count + 1)
@@ -47,6 +52,7 @@ class CountingEnv(Env):
         obs = jax.tree.map(poison, self._obs(physics))
         return next_state(state, physics, obs, reward=poison(physics.count.astype(jnp.float32)),
                           terminated=physics.count >= self.terminate_at,
+                          info={"sim_state": poison(self._sim_state(physics))},
                           metrics={"at_two": poison((physics.count == 2).astype(jnp.float32))})
 
 
@@ -202,12 +208,14 @@ def test_unstable_world_is_zeroed_truncated_flagged_counted_and_isolated():
     bad, good = (jax.tree.map(lambda x, e=e: x[0, e], states) for e in (0, 1))
     assert float(bad.obs["target"]["count"][0]) == 0.0 and float(bad.reward) == 0.0
     assert float(bad.obs["privileged"]["start"][0]) == 0.0
+    np.testing.assert_array_equal(bad.info["sim_state"], 0.0)
     assert bool(bad.truncated) and not bool(bad.terminated)
     assert bool(bad.info["unstable"]) and int(bad.info["unstable_count"]) == 1
     assert float(bad.metrics["at_two"]) == 0.0
     assert float(bad.info["last_episode"]["return"]) == 0.0 and bool(bad.info["episode_done"])
     # the other env of the batch carries on untouched
     assert float(good.obs["target"]["count"][0]) == 1.0 and float(good.reward) == 1.0
+    assert float(good.info["sim_state"][0]) == 1.0
     assert not bool(good.info["unstable"]) and int(good.info["unstable_count"]) == 0
     assert not bool(good.is_last)
     # next call: the bad env starts over, keeping its count of unstable episodes
