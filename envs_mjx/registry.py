@@ -36,6 +36,24 @@ def default_config(name: str):
     return task_class(name).Config()
 
 
+def _check_override_type(name: str, field: str, default, value) -> None:
+    """Scalars must keep their default's type (an int is fine where a float is expected)."""
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    else:
+        return
+    if not ok:
+        raise TypeError(f"override {field}={value!r} for env {name!r} has type "
+                        f"{type(value).__name__}, expected {type(default).__name__} "
+                        f"(default {default!r})")
+
+
 def make(name: str, **overrides) -> Env:
     """The task ``name`` (unwrapped: no batch axis, truncation or auto-reset; see
     ``envs_mjx.core.wrap_for_training``), with its config fields replaced by ``overrides``."""
@@ -45,4 +63,6 @@ def make(name: str, **overrides) -> Env:
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown override(s) {unknown} for env {name!r}; valid: {sorted(fields)}")
+    for field, value in overrides.items():
+        _check_override_type(name, field, getattr(config, field), value)
     return cls(dataclasses.replace(config, **overrides))

@@ -38,6 +38,13 @@ def test_overrides_apply():
     assert make("bumps_2d").config == default_config("bumps_2d")
 
 
+def test_override_of_the_wrong_type_is_rejected_naming_the_field():
+    with pytest.raises(TypeError, match=r"grid_size='5'.*type str, expected int"):
+        make("blind_nav", grid_size="5")
+    with pytest.raises(TypeError, match="episode_length=True"):
+        make("car_flag", episode_length=True)
+
+
 def test_bad_override_values_are_rejected_by_the_task():
     with pytest.raises(ValueError, match="grid_size must be >= 2"):
         make("bumps_2d", grid_size=1)
