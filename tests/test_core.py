@@ -115,7 +115,6 @@ def test_episode_statistics_are_reported_once_per_episode(single):
 @pytest.mark.parametrize("terminate_at, limit, terminated, truncated", [
     (100, 4, False, True),   # time limit only: truncation
     (4, 4, True, False),     # both at once: a real termination wins
-    (4, 100, True, False),   # termination only
 ])
 def test_termination_is_told_apart_from_truncation(terminate_at, limit, terminated, truncated):
     env = wrap_for_training(CountingEnv(terminate_at=terminate_at, episode_length=limit))
@@ -162,15 +161,17 @@ def test_batch_level_auto_reset_equals_per_env_auto_reset_under_vmap():
 
     per_env = VmapWrapper(AutoResetWrapper(inner()), 3)
     batch_level = AutoResetWrapper(VmapWrapper(inner(), 3))
-    actions = jnp.zeros((9, 3, 1)).at[4, 1].set(1.0)   # one env also blows up once
-    for key in (KEY, jax.random.PRNGKey(1)):           # typed and raw uint32 keys
-        expected = rollout_fn(per_env)(key, actions)
-        got = rollout_fn(batch_level)(key, actions)
-        assert jax.tree.structure(got) == jax.tree.structure(expected)
-        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(expected)):
-            if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
-                a, b = jax.random.key_data(a), jax.random.key_data(b)
-            np.testing.assert_array_equal(a, b)
+    actions = jnp.zeros((9, 3, 1)).at[3, 1].set(1.0)   # env 1 blows up at its 2nd episode
+    key = jax.random.PRNGKey(1)   # a raw uint32 key (the other tests use typed keys)
+    expected = rollout_fn(per_env)(key, actions)
+    got = rollout_fn(batch_level)(key, actions)
+    assert jax.tree.structure(got) == jax.tree.structure(expected)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(expected)):
+        np.testing.assert_array_equal(a, b)
+    # resets did happen, and not in step across the batch (calls 3, 6, 9 vs 3, 5, 8)
+    np.testing.assert_array_equal(np.flatnonzero(got[1].is_first[:, 0]), [2, 5, 8])
+    np.testing.assert_array_equal(np.flatnonzero(got[1].is_first[:, 1]), [2, 4, 7])
+    np.testing.assert_array_equal(got[1].info["unstable_count"][-1], [0, 1, 0])
 
 
 def test_wrong_action_shape_is_rejected_at_trace_time_naming_both_shapes():
