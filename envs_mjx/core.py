@@ -456,19 +456,18 @@ class AutoResetWrapper(Wrapper):
         if self.cached:
             extra["cached_first"] = state.info["cached_first"]
         done = state.is_last
+        # Every env steps (a finished env's result is then discarded: its action is ignored);
+        # the step sits outside the cond so that it is traced and compiled once.
+        stepped = self.env.step(state, action)
+        stepped = stepped.replace(info={**stepped.info, **extra})
 
-        def step_all(_):
-            nxt = self.env.step(state, action)
-            return nxt.replace(info={**nxt.info, **extra})
-
-        def step_and_reset_finished(_):
-            # A finished env's step result is discarded: its action is ignored (delayed reset).
+        def reset_finished(stepped):
             fresh = state.info["cached_first"] if self.cached else self.env.reset_each(reset_keys)
             keep = {k: state.info[k] for k in _KEPT_ACROSS_RESETS if k in state.info}
             fresh = fresh.replace(info={**fresh.info, **keep, **extra})
-            return _select_per_env(done, fresh, step_all(None))
+            return _select_per_env(done, fresh, stepped)
 
-        return jax.lax.cond(jnp.any(done), step_and_reset_finished, step_all, None)
+        return jax.lax.cond(jnp.any(done), reset_finished, lambda stepped: stepped, stepped)
 
 
 class VmapWrapper(Wrapper):

@@ -174,6 +174,32 @@ def test_batch_level_auto_reset_equals_per_env_auto_reset_under_vmap():
     np.testing.assert_array_equal(got[1].info["unstable_count"][-1], [0, 1, 0])
 
 
+class TraceCountingEnv(CountingEnv):
+    """Counts how often reset and step are traced (Python runs once per trace)."""
+
+    def __init__(self):
+        super().__init__()
+        self.traces = {"reset": 0, "step": 0}
+
+    def _reset(self, key):
+        self.traces["reset"] += 1
+        return super()._reset(key)
+
+    def _step(self, state, action):
+        self.traces["step"] += 1
+        return super()._step(state, action)
+
+
+@pytest.mark.parametrize("cached_reset, resets", [(False, 1), (True, 0)])
+def test_a_wrapped_step_traces_the_task_step_and_reset_once(cached_reset, resets):
+    task = TraceCountingEnv()
+    env = wrap_for_training(task, num_envs=2, cached_reset=cached_reset)
+    state = jax.eval_shape(env.reset, KEY)
+    task.traces.update(reset=0, step=0)
+    jax.jit(env.step).lower(state, jnp.zeros((2, 1)))
+    assert task.traces == {"reset": resets, "step": 1}
+
+
 def test_wrong_action_shape_is_rejected_at_trace_time_naming_both_shapes():
     env = wrap_for_training(CountingEnv())
     state = env.reset(KEY)
