@@ -83,7 +83,8 @@ def image(height: int, width: int, stream: Stream, channels: int = 3) -> KeySpec
 
 @dataclasses.dataclass(frozen=True)
 class ObsSpec:
-    """Specs of every observation key, grouped by stream: ``{"target": {...}, "privileged": {...}}``."""
+    """Specs of every observation key, grouped by stream:
+    ``{"target": {...}, "privileged": {...}}``."""
 
     target: Mapping[str, KeySpec]
     privileged: Mapping[str, KeySpec]
@@ -143,7 +144,8 @@ class ObsSpec:
 
 @dataclasses.dataclass(frozen=True)
 class ActionSpec:
-    """Continuous box actions in [-1, 1]^size, or ``discrete`` actions given one-hot over ``size``."""
+    """Continuous box actions in [-1, 1]^size, or ``discrete`` actions given one-hot over
+    ``size`` choices."""
 
     size: int
     discrete: bool = False
@@ -415,7 +417,7 @@ def _split_each(keys: jax.Array, batch_ndim: int) -> tuple[jax.Array, jax.Array]
 
 
 def _select_per_env(done: jax.Array, if_done, otherwise):
-    """Per env of the batch, the leaves of ``if_done`` where ``done`` else those of ``otherwise``."""
+    """Per env of the batch: the leaves of ``if_done`` where ``done``, else of ``otherwise``."""
 
     def pick(a, b):
         mask = done.reshape(done.shape + (1,) * (jnp.ndim(a) - done.ndim))

@@ -38,9 +38,10 @@ class CountingEnv(Env):
         return jnp.stack([physics.count.astype(jnp.float32), physics.start])
 
     def _reset(self, key):
-        physics = Counter(jnp.zeros((), jnp.int32), jax.random.uniform(key, (), jnp.float32, 0, 1e3))
-        return initial_state(physics, self._obs(physics), info={"sim_state": self._sim_state(physics)},
-                             metrics={"at_two": 0.0})
+        start = jax.random.uniform(key, (), jnp.float32, 0, 1e3)
+        physics = Counter(jnp.zeros((), jnp.int32), start)
+        return initial_state(physics, self._obs(physics),
+                             info={"sim_state": self._sim_state(physics)}, metrics={"at_two": 0.0})
 
     def _step(self, state, action):
         physics = state.physics.replace(count=state.physics.count + 1)

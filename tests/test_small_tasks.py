@@ -146,7 +146,8 @@ def test_blind_nav_resets_are_uniform_over_distinct_cells(nav):
 # --------------------------------------------------------------------------------------------
 
 BUMPS_STEPS = 40
-L, R, B, F, S = range(5)   # tasks.md order: left (−x), right (+x), backward (−y), forward (+y), stay
+# tasks.md's action order: left (−x), right (+x), backward (−y), forward (+y), stay
+L, R, B, F, S = range(5)
 
 
 def bumps_actions(indices):

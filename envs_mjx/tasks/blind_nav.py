@@ -37,7 +37,7 @@ def sample_distinct_cells(key: jax.Array, grid_size: int) -> tuple[jax.Array, ja
     agent_key, goal_key = jax.random.split(key)
     cells = grid_size * grid_size
     agent = jax.random.randint(agent_key, (), 0, cells)
-    # Draw among the other cells - 1 cells by skipping over the agent's index.
+    # Draw one of the (cells - 1) other cells: skip over the agent's index.
     goal = jax.random.randint(goal_key, (), 0, cells - 1)
     goal = goal + (goal >= agent)
     return cell_of(agent, grid_size), cell_of(goal, grid_size)
