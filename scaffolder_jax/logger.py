@@ -55,7 +55,7 @@ def read_jsonl(path: str | pathlib.Path) -> list[dict]:
 
 class Logger:
     def __init__(self, logdir: str | pathlib.Path, seeds: tuple[int, ...],
-                 tensorboard: bool = True, stream=sys.stdout):
+                 tensorboard: bool = True, stream=None):
         self.logdir = pathlib.Path(logdir)
         self.logdir.mkdir(parents=True, exist_ok=True)
         self.seeds = tuple(seeds)
@@ -126,7 +126,7 @@ class Logger:
 
     def print(self, message: str) -> None:
         stamp = time.strftime("%H:%M:%S")
-        print(f"[{stamp}] {message}", file=self.stream, flush=True)
+        print(f"[{stamp}] {message}", file=self.stream or sys.stdout, flush=True)
 
     def flush(self) -> None:
         for writer in self._writers.values():

@@ -7,7 +7,7 @@ can shard that axis over a ``jax.sharding.Mesh`` without touching the functions 
 
 One chunk (``make_train_chunk``) is, per seed::
 
-    scan over iterations:
+    loop over num_iters iterations (a traced count: one compile serves every chunk length):
         collect: scan over K batched env steps (act with pi+ or pi- per env, insert, env.step)
         learn:   scan over U updates (sample B windows of T steps, Agent.update)
 
@@ -43,6 +43,8 @@ from flax import struct
 
 from envs_mjx import core
 from scaffolder_jax import replay as replay_lib
+from scaffolder_jax.checkpoint import Checkpointer
+from scaffolder_jax.logger import Logger, progress_line
 
 COUNTERS = ("env_steps", "updates", "prefill_steps", "explore_steps", "target_steps",
             "explore_episodes", "target_episodes", "nonfinite", "nonfinite_streak",
@@ -154,9 +156,12 @@ class Setup:
 def make_setup(task: core.Env, agent, run: RunConfig, batch_size: int,
                batch_length: int) -> Setup:
     """``task``: an unwrapped env (``envs_mjx.make(name)``); ``agent``: an ``Agent``."""
+    for name in ("eval_episodes", "eval_every", "num_envs", "chunk_steps"):
+        if getattr(run, name) < 1:
+            raise ValueError(f"run.{name} must be >= 1, got {getattr(run, name)}")
+    if not run.seeds or len(set(run.seeds)) != len(run.seeds):
+        raise ValueError(f"run.seeds must be distinct and non-empty, got {run.seeds}")
     schedule = make_schedule(run, batch_size, batch_length)
-    if run.eval_episodes < 1:
-        raise ValueError(f"eval_episodes must be >= 1, got {run.eval_episodes}")
     return Setup(task=task, agent=agent, run=run, schedule=schedule,
                  train_env=core.wrap_for_training(task, run.num_envs),
                  eval_env=core.wrap_for_training(task, run.eval_episodes))
@@ -181,10 +186,19 @@ def seed_keys(seeds) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
 
 
+@functools.lru_cache(maxsize=8)
+def _jitted_init(setup: Setup):
+    return jax.jit(jax.vmap(functools.partial(_init_one, setup)))
+
+
 def init_run_state(setup: Setup, seeds=None) -> RunState:
-    """A fresh ``RunState`` with a leading seed axis (default: ``setup.run.seeds``)."""
+    """A fresh ``RunState`` with a leading seed axis (default: ``setup.run.seeds``).
+
+    Its arrays are committed to the first device, exactly like a state restored from a
+    checkpoint, so fresh and restored states hit the same compiled chunk."""
     keys = seed_keys(setup.run.seeds if seeds is None else seeds)
-    return jax.jit(jax.vmap(functools.partial(_init_one, setup)))(keys)
+    state = _jitted_init(setup)(keys)
+    return jax.device_put(state, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
 
 
 def abstract_run_state(setup: Setup, seeds=None):
@@ -296,28 +310,46 @@ def _update_step(setup: Setup, state: RunState, _) -> tuple[RunState, dict]:
 
 
 def _iteration(setup: Setup, state: RunState, _) -> tuple[RunState, tuple[dict, dict]]:
+    """K collection steps then U updates; episode stats and update metrics summed."""
     schedule = setup.schedule
     state, stats = jax.lax.scan(functools.partial(_policy_step, setup), state, None,
                                 length=schedule.steps_per_iter)
     state, metrics = jax.lax.scan(functools.partial(_update_step, setup), state, None,
                                   length=schedule.updates_per_iter)
-    return state, (jax.tree.map(jnp.sum, stats), metrics)
+    return state, jax.tree.map(lambda x: jnp.sum(x, axis=0), (stats, metrics))
 
 
-def _chunk_one(setup: Setup, state: RunState) -> tuple[RunState, dict]:
-    state, (stats, metrics) = jax.lax.scan(functools.partial(_iteration, setup), state, None,
-                                           length=setup.schedule.iters_per_chunk)
-    # metrics: (iters, U) per key -> mean over the chunk's updates; stats: summed episodes.
-    out = {key: jnp.mean(value) for key, value in metrics.items()}
-    out.update({f"collect/{key}": jnp.sum(value) for key, value in stats.items()})
+def _chunk_one(setup: Setup, state: RunState, num_iters: jax.Array) -> tuple[RunState, dict]:
+    """``num_iters`` iterations. The count is traced, so one compiled chunk serves every length
+    (the host shortens the chunk that reaches the budget or an evaluation point)."""
+    iteration = functools.partial(_iteration, setup)
+    _, sums_shape = jax.eval_shape(iteration, state, None)
+    zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), sums_shape)
+
+    def body(_, carry):
+        state, sums = carry
+        state, new = iteration(state, None)
+        return state, jax.tree.map(jnp.add, sums, new)
+
+    state, (stats, metrics) = jax.lax.fori_loop(0, num_iters, body, (state, zeros))
+    updates = jnp.maximum(num_iters * setup.schedule.updates_per_iter, 1).astype(jnp.float32)
+    out = {key: value / updates for key, value in metrics.items()}
+    out.update({f"collect/{key}": value for key, value in stats.items()})
     return state, out
 
 
 def make_train_chunk(setup: Setup):
-    """jit(vmap over seeds) of one chunk: ``chunk(state) -> (state, outputs)``; the state is
+    """jit(vmap over seeds) of one chunk: ``chunk(state, num_iters) -> (state, outputs)``, with
+    ``num_iters`` an int32 scalar (``setup.schedule.iters_per_chunk`` for a full chunk of
+    ``schedule.chunk_env_steps`` env steps and ``schedule.chunk_updates`` updates); the state is
     donated. ``outputs`` holds, per seed, the mean of every update metric over the chunk and
-    ``collect/<policy>/{episodes, return_sum, score_sum, length_sum}``."""
-    return jax.jit(jax.vmap(functools.partial(_chunk_one, setup)), donate_argnums=0)
+    ``collect/<policy>/{episodes, return_sum, score_sum, length_sum}`` (sums over the chunk)."""
+    chunk = jax.vmap(functools.partial(_chunk_one, setup), in_axes=(0, None))
+    return jax.jit(chunk, donate_argnums=0)
+
+
+def full_chunk(setup: Setup) -> np.int32:
+    return np.int32(setup.schedule.iters_per_chunk)
 
 
 # --------------------------------------------------------------------------------------------
@@ -457,7 +489,8 @@ def compile_run(setup: Setup, abstract_state: RunState) -> Compiled:
     """Compile prefill, chunk and evaluation ahead of time (timed separately from training)."""
     seconds = {}
     start = time.perf_counter()
-    chunk = make_train_chunk(setup).lower(abstract_state).compile()
+    iters = jax.ShapeDtypeStruct((), jnp.int32)
+    chunk = make_train_chunk(setup).lower(abstract_state, iters).compile()
     seconds["chunk"] = time.perf_counter() - start
     start = time.perf_counter()
     prefill = make_prefill(setup).lower(abstract_state).compile()
@@ -544,65 +577,90 @@ def _restore_or_init(setup: Setup, checkpointer, abstract_state, logger) -> RunS
     return checkpointer.restore(abstract_state, latest)
 
 
-def train(setup: Setup, logdir, logger=None) -> RunState:
-    """Run (or resume) training until ``run.steps`` env steps; returns the final run state.
-
-    Rerunning with the same logdir resumes from the newest checkpoint in ``logdir/checkpoints``.
-    """
-    from scaffolder_jax.checkpoint import Checkpointer
-    from scaffolder_jax.logger import Logger, progress_line
-
-    run, schedule = setup.run, setup.schedule
-    logdir = pathlib.Path(logdir)
-    logger = logger or Logger(logdir, run.seeds)
+def _prepare(setup: Setup, checkpointer, logger) -> tuple[Compiled, RunState]:
+    """Compile (timed), check device memory, then restore the newest checkpoint or start."""
     abstract = abstract_run_state(setup)
     compiled = compile_run(setup, abstract)
     logger.print("compile seconds (time to first chunk): " + ", ".join(
         f"{k} {v:.1f}" for k, v in compiled.seconds.items()))
     plan = memory_plan(abstract, compiled.chunk)
-    check_memory(plan, device_memory_limit(), run.memory_fraction)
+    check_memory(plan, device_memory_limit(), setup.run.memory_fraction)
     logger.print(f"device memory plan: state {plan['state']:,} B (replay {plan['replay']:,} B), "
-                 f"chunk temporaries {plan['temp']:,} B; schedule {schedule}")
+                 f"chunk temporaries {plan['temp']:,} B; {setup.schedule}")
+    return compiled, _restore_or_init(setup, checkpointer, abstract, logger)
+
+
+def iterations_until(setup: Setup, step: int, target: int) -> int:
+    """Iterations (each K batched env steps) needed to reach ``target`` env steps."""
+    per_iter = setup.schedule.steps_per_iter * setup.schedule.num_envs
+    return max(1, -(-(target - step) // per_iter))
+
+
+def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: int,
+                 logger) -> tuple[RunState, dict]:
+    """One chunk of ``num_iters`` iterations, then its metrics and a progress line."""
+    schedule = setup.schedule
+    start = time.perf_counter()
+    state, outputs = compiled.chunk(state, np.int32(num_iters))
+    counters = host_counters(state)  # waits for the chunk
+    seconds = time.perf_counter() - start
+    step = int(counters["env_steps"][0])
+    env_rate = num_iters * schedule.steps_per_iter * schedule.num_envs / seconds
+    update_rate = num_iters * schedule.updates_per_iter / seconds
+    rates = {"perf/env_steps_per_s": env_rate, "perf/updates_per_s": update_rate}
+    logger.write_metrics(step, [{**r, **rates} for r in chunk_records(outputs, counters)])
+    logger.print(progress_line(step, setup.run.steps, int(counters["updates"][0]), env_rate,
+                               update_rate, {"nonfinite": int(counters["nonfinite"].sum())}))
+    check_nonfinite(counters, setup.run, logger)
+    return state, counters
+
+
+def train(setup: Setup, logdir, logger=None) -> RunState | None:
+    """Run (or resume) training until ``run.steps`` env steps; returns the final run state
+    (None when the logdir already holds a complete run: nothing is compiled then).
+
+    Rerunning with the same logdir resumes from the newest checkpoint in ``logdir/checkpoints``.
+    Chunks end early where they would pass an evaluation point or the budget, so evaluations
+    fall on multiples of ``eval_every`` (to within K batched env steps) and the budget is
+    overshot by less than K * num_envs env steps.
+    """
+    run = setup.run
+    logdir = pathlib.Path(logdir)
     checkpointer = Checkpointer(logdir / "checkpoints")
-    state = _restore_or_init(setup, checkpointer, abstract, logger)
-    counters = host_counters(state)
-    start_step = evaluated_at = int(counters["env_steps"][0])
-    if start_step >= run.steps:
-        logger.print(f"the run in {logdir} is already complete ({start_step:,} env steps)")
+    latest = checkpointer.latest_step()
+    if latest is not None and latest >= run.steps:
+        (logger or Logger(logdir, run.seeds, tensorboard=False)).print(
+            f"the run in {logdir} is already complete ({latest:,} env steps)")
         checkpointer.close()
-        return state
-    if start_step == 0 and run.eval_initial:
+        return None
+    own_logger, logger = logger is None, logger or Logger(logdir, run.seeds)
+    compiled, state = _prepare(setup, checkpointer, logger)
+    counters = host_counters(state)
+    step = evaluated_at = int(counters["env_steps"][0])
+    if step == 0 and run.eval_initial:
         run_evaluation(setup, compiled, state, logger)
     if counters["prefill_steps"][0] == 0:
         state = compiled.prefill(state)
-        counters = host_counters(state)
-    next_eval = (int(counters["env_steps"][0]) // run.eval_every + 1) * run.eval_every
+        step = int(host_counters(state)["env_steps"][0])
+    next_eval = (step // run.eval_every + 1) * run.eval_every
     last_save = time.monotonic()
-    while int(counters["env_steps"][0]) < run.steps:
-        start = time.perf_counter()
-        state, outputs = compiled.chunk(state)
-        counters = host_counters(state)  # waits for the chunk
-        seconds = time.perf_counter() - start
+    while step < run.steps:
+        num_iters = min(setup.schedule.iters_per_chunk, iterations_until(setup, step, next_eval),
+                        iterations_until(setup, step, run.steps))
+        state, counters = _train_chunk(setup, compiled, state, num_iters, logger)
         step = int(counters["env_steps"][0])
-        records = chunk_records(outputs, counters)
-        rates = {"perf/env_steps_per_s": schedule.chunk_env_steps / seconds,
-                 "perf/updates_per_s": schedule.chunk_updates / seconds}
-        logger.write_metrics(step, [{**r, **rates} for r in records])
-        logger.print(progress_line(step, run.steps, int(counters["updates"][0]),
-                                   rates["perf/env_steps_per_s"], rates["perf/updates_per_s"],
-                                   {"nonfinite": int(counters["nonfinite"].sum())}))
-        check_nonfinite(counters, run, logger)
         if step >= next_eval:
             run_evaluation(setup, compiled, state, logger)
             evaluated_at, next_eval = step, (step // run.eval_every + 1) * run.eval_every
         if time.monotonic() - last_save >= run.save_every:
             checkpointer.save(step, state)
             last_save = time.monotonic()
-    step = int(counters["env_steps"][0])
     if evaluated_at != step:
         run_evaluation(setup, compiled, state, logger)
     if checkpointer.latest_step() != step:
         checkpointer.save(step, state)
     logger.flush()
+    if own_logger:
+        logger.close()
     checkpointer.close()
     return state

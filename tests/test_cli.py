@@ -1,0 +1,105 @@
+"""Command line: a debug smoke run of the real agent, resume/complete detection, bad input."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from experiments import run as cli
+from scaffolder_jax.logger import read_jsonl
+
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
+# debug: 2 envs, B*T = 4*8 = 32 -> prefill 7 + 16 = 23 batched steps (46 env steps); a chunk is
+# 16 batched steps (32 env steps). 110 env steps = prefill + 2 chunks.
+STEPS = 110
+
+
+def run_cli(*args, timeout=900):
+    return subprocess.run([sys.executable, "-m", "experiments.run", *args], env=ENV,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    logdir = tmp_path_factory.mktemp("cli") / "run"
+    args = ["--env=blind_nav", "--configs=debug", "--method=dreamerv3", f"--steps={STEPS}",
+            f"--logdir={logdir}"]
+    return logdir, args, run_cli(*args)
+
+
+def test_debug_run_writes_config_metrics_scores_and_checkpoint(smoke):
+    logdir, _, result = smoke
+    assert result.returncode == 0, result.stderr[-3000:]
+    config = yaml.safe_load((logdir / "config.yaml").read_text())
+    assert (config["env"], config["method"], config["size"]) == ("blind_nav", "dreamerv3",
+                                                                 "debug")
+    assert config["run"]["steps"] == STEPS and config["agent"]["batch_size"] == 4
+    metrics = read_jsonl(logdir / "metrics.jsonl")
+    assert [m["step"] for m in metrics] == [78, 110]
+    assert all(any(k.startswith("loss/") for k in m) for m in metrics)
+    # dreamerv3 has no pi+: its one actor collects every step.
+    assert metrics[-1]["counters/explore_steps"] == 0
+    assert metrics[-1]["counters/target_steps"] == 64
+    assert metrics[-1]["counters/updates"] == 2 * 32
+    scores = read_jsonl(logdir / "scores.jsonl")
+    assert [(s["step"], s["policy"]) for s in scores] == [(0, "target"), (STEPS, "target")]
+    assert len(scores[0]["episode_scores"]) == 2
+    assert (logdir / "checkpoints" / str(STEPS)).is_dir()
+    assert "env steps/s" in result.stdout and "compile seconds" in result.stdout
+
+
+def test_rerunning_the_same_command_finds_the_run_complete(smoke):
+    _, args, first = smoke
+    assert first.returncode == 0
+    again = run_cli(*args)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "already complete" in again.stdout
+
+
+def test_resuming_with_a_different_config_is_refused(smoke, capsys):
+    _, args, first = smoke
+    assert first.returncode == 0
+    assert cli.main(args + ["--agent.actor_opt.lr=0.5"]) == 2
+    assert "agent.actor_opt.lr: 3e-05 -> 0.5" in capsys.readouterr().err
+
+
+def test_bad_env_exits_2_listing_the_envs():
+    result = run_cli("--env=no_such_env")
+    assert result.returncode == 2
+    assert "blind_nav" in result.stderr and "car_flag" in result.stderr
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--method=nope"], "scaffolder"),
+    (["--size=huge"], "xsmall"),
+    (["--configs=nope"], "debug"),
+    (["--agent.actor_opt.lrr=1"], "lr, eps, clip"),
+    (["--run.num_envs=four"], "not an integer"),
+    (["--agent.rssm=3"], "a group of fields"),
+    (["--seeds=a"], "comma list"),
+    (["--bogus"], "dotted overrides"),
+])
+def test_bad_input_exits_2_naming_the_valid_choices(argv, expected, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.parse_args(["--env=blind_nav", *argv])
+    assert exit_info.value.code == 2
+    assert expected in capsys.readouterr().err
+
+
+def test_overrides_are_parsed_by_field_type():
+    experiment = cli.parse_args([
+        "--env=blind_nav", "--configs=debug", "--steps=2e4", "--seeds=3,5",
+        "--agent.actor_opt.lr=3e-3", "--run.video=false", "--task.grid_size=5",
+        "--agent.method.critic_inputs=deter,stoch", "--agent.method.guided_keep_until=none"])
+    assert experiment.run.steps == 20_000 and experiment.agent.budget == 20_000
+    assert experiment.run.seeds == (3, 5) and experiment.run.video is False
+    assert experiment.agent.actor_opt.lr == 3e-3 and experiment.task.grid_size == 5
+    assert experiment.agent.method.critic_inputs == ("deter", "stoch")
+    assert experiment.agent.size == "debug" and experiment.run.num_envs == 2
+    # Task defaults without blocks: blind_nav is xsmall, ratio 512, 250k steps (spec §11).
+    default = cli.parse_args(["--env=blind_nav"])
+    assert (default.size, default.run.train_ratio, default.run.steps) == ("xsmall", 512, 250_000)
+    assert default.run.eval_every == 10_000 and default.run.num_envs == 4
+    assert default.logdir == "logs/blind_nav/scaffolder-xsmall"

@@ -1,0 +1,168 @@
+"""The loop contract with the real Agent (scaffolder, debug size) on blind_nav: counters, exact
+train ratio, replay contents, per-env pi+/pi- alternation, the seed axis and exact resume.
+
+One setup is compiled once for the whole module (chunk + prefill); every test reuses it.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import run as cli
+from scaffolder_jax import loop
+from scaffolder_jax.checkpoint import Checkpointer
+
+NUM_CHUNKS = 4
+ARGS = ["--env=blind_nav", "--configs=debug", "--steps=100000", "--seeds=2",
+        "--task.episode_length=12", "--task.grid_size=4"]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return cli.build(cli.parse_args(ARGS))
+
+
+@pytest.fixture(scope="module")
+def compiled(setup):
+    return loop.make_prefill(setup), loop.make_train_chunk(setup)
+
+
+def fresh_prefilled(setup, compiled):
+    prefill, _ = compiled
+    return prefill(loop.init_run_state(setup))
+
+
+@pytest.fixture(scope="module")
+def straight_run(setup, compiled):
+    """NUM_CHUNKS chunks from a fresh prefilled state: (states after each chunk, outputs)."""
+    _, chunk = compiled
+    state = fresh_prefilled(setup, compiled)
+    after_prefill = loop.host_counters(state)
+    outputs = []
+    for _ in range(NUM_CHUNKS):
+        state, out = chunk(state, loop.full_chunk(setup))
+        outputs.append(jax.device_get(out))
+    return after_prefill, jax.device_get(state), outputs
+
+
+def test_schedule_follows_the_spec_examples():
+    def schedule(ratio, envs, batch=16, length=64):
+        run = loop.RunConfig(train_ratio=ratio, num_envs=envs, chunk_steps=4096)
+        return loop.make_schedule(run, batch, length)
+
+    assert (schedule(512, 4).steps_per_iter, schedule(512, 4).updates_per_iter) == (1, 2)
+    assert (schedule(16, 4).steps_per_iter, schedule(16, 4).updates_per_iter) == (16, 1)
+    assert (schedule(16, 1).steps_per_iter, schedule(16, 1).updates_per_iter) == (64, 1)
+    assert (schedule(512, 1).steps_per_iter, schedule(512, 1).updates_per_iter) == (2, 1)
+    assert (schedule(512, 3).steps_per_iter, schedule(512, 3).updates_per_iter) == (2, 3)
+    for ratio, envs in [(512, 4), (16, 4), (16, 1), (512, 3), (100, 4)]:
+        assert schedule(ratio, envs).train_ratio == ratio
+    # Prefill until B*T = 1024 windows: 4 * (filled - 63) >= 1024 -> 319 steps per env.
+    assert schedule(512, 4).prefill_steps == 319
+    with pytest.raises(ValueError, match="train_ratio"):
+        schedule(0, 4)
+    with pytest.raises(ValueError, match="prefill needs"):
+        loop.make_schedule(loop.RunConfig(replay_size=100, num_envs=4), 16, 64)
+
+
+def test_counters_and_realised_train_ratio_are_exact(setup, straight_run):
+    after_prefill, state, _ = straight_run
+    schedule, envs = setup.schedule, setup.schedule.num_envs
+    counters = {k: np.asarray(v) for k, v in state.counters.items()}
+    prefill = schedule.prefill_steps * envs
+    np.testing.assert_array_equal(after_prefill["env_steps"], [prefill] * 2)
+    np.testing.assert_array_equal(after_prefill["updates"], [0, 0])
+    trained = NUM_CHUNKS * schedule.chunk_env_steps
+    np.testing.assert_array_equal(counters["env_steps"], [prefill + trained] * 2)
+    np.testing.assert_array_equal(counters["prefill_steps"], [prefill] * 2)
+    np.testing.assert_array_equal(counters["updates"], [NUM_CHUNKS * schedule.chunk_updates] * 2)
+    np.testing.assert_array_equal(counters["explore_steps"] + counters["target_steps"],
+                                  [trained] * 2)
+    replayed = counters["updates"] * schedule.batch_size * schedule.batch_length
+    realised = replayed / (counters["env_steps"] - counters["prefill_steps"])
+    np.testing.assert_array_equal(realised, [setup.run.train_ratio] * 2)
+    assert np.all(np.asarray(state.agent.updates) + np.asarray(state.agent.skipped)
+                  == counters["updates"])
+    assert counters["nonfinite"].sum() == 0
+
+
+def test_replay_holds_every_transition_in_order(setup, straight_run):
+    _, state, _ = straight_run
+    schedule = setup.schedule
+    total = schedule.prefill_steps + NUM_CHUNKS * schedule.chunk_env_steps // schedule.num_envs
+    assert total <= schedule.capacity  # nothing evicted: the buffer is the whole history
+    np.testing.assert_array_equal(state.replay.filled, [total] * 2)
+    steps = jax.tree.map(lambda x: np.asarray(x)[:, :total], state.replay.steps)
+    first, last = steps["is_first"], steps["is_last"]
+    action, reward = steps["action"], steps["reward"]
+    assert first[:, 0].all()                       # the reset observation
+    np.testing.assert_array_equal(first[:, 1:], last[:, :-1])   # delayed auto-reset
+    assert np.all(action[last] == 0.0)              # zero action at is_last (spec §5.1)
+    np.testing.assert_allclose(action[~last].sum(-1), 1.0, atol=1e-6)   # one-hot elsewhere
+    np.testing.assert_allclose(action[~last].max(-1), 1.0, atol=1e-6)
+    assert np.all(reward[first] == 0.0)
+    assert np.all(steps["is_terminal"] <= last)
+    # blind_nav: reward 1 exactly on reaching the goal, which terminates.
+    np.testing.assert_array_equal(reward == 1.0, steps["is_terminal"])
+    assert last.sum() > 10 * schedule.num_envs     # many episodes ended
+
+
+def test_each_env_alternates_policies_at_its_episode_boundaries(setup, straight_run):
+    _, state, _ = straight_run
+    schedule = setup.schedule
+    total = int(np.asarray(state.replay.filled)[0])
+    counters = {k: np.asarray(v) for k, v in state.counters.items()}
+    last = np.asarray(state.replay.steps["is_last"])[:, schedule.prefill_steps:total]
+    initial = np.arange(schedule.num_envs) % 2 == 0          # even envs start with pi+
+    for seed in range(2):
+        ended = last[seed].sum(0)                              # per env, policy phase
+        explore = np.where(initial, (ended + 1) // 2, ended // 2).sum()
+        assert counters["explore_episodes"][seed] == explore
+        assert counters["target_episodes"][seed] == ended.sum() - explore
+        np.testing.assert_array_equal(np.asarray(state.explore)[seed], initial ^ (ended % 2 == 1))
+        share = explore / ended.sum()
+        assert 0.3 < share < 0.7
+
+
+def test_seed_axis_leads_every_leaf_and_seeds_differ(straight_run):
+    _, state, _ = straight_run
+    assert all(np.shape(x)[0] == 2 for x in jax.tree.leaves(state))
+    params = jax.tree.leaves(state.agent.params)
+    assert any(not np.array_equal(p[0], p[1]) for p in params)
+
+
+def test_chunk_outputs_carry_agent_metrics_and_episode_stats(straight_run):
+    _, _, outputs = straight_run
+    out = outputs[-1]
+    assert any(k.startswith("loss/") for k in out)
+    assert "nonfinite" in out and np.all(out["nonfinite"] == 0)
+    assert all(np.all(np.isfinite(v)) for v in out.values())
+    records = loop.chunk_records(out, {k: np.zeros(2, int) for k in loop.COUNTERS})
+    assert len(records) == 2 and "train/explore/episodes" in records[0]
+
+
+def test_resume_from_a_checkpoint_is_bit_identical(setup, compiled, straight_run, tmp_path):
+    _, straight_state, straight_outputs = straight_run
+    _, chunk = compiled
+    state = fresh_prefilled(setup, compiled)
+    for _ in range(NUM_CHUNKS // 2):
+        state, _ = chunk(state, loop.full_chunk(setup))
+    checkpointer = Checkpointer(tmp_path / "ckpt")
+    step = int(loop.host_counters(state)["env_steps"][0])
+    checkpointer.save(step, state)
+    del state
+    state = checkpointer.restore(loop.abstract_run_state(setup))
+    assert checkpointer.latest_step() == step
+    outputs = []
+    for _ in range(NUM_CHUNKS - NUM_CHUNKS // 2):
+        state, out = chunk(state, loop.full_chunk(setup))
+        outputs.append(jax.device_get(out))
+    for resumed, straight in zip(outputs, straight_outputs[NUM_CHUNKS // 2:]):
+        for key in straight:
+            np.testing.assert_array_equal(resumed[key], straight[key], err_msg=key)
+    resumed_leaves = jax.tree.leaves(jax.device_get(state))
+    straight_leaves = jax.tree.leaves(straight_state)
+    assert len(resumed_leaves) == len(straight_leaves)
+    for a, b in zip(resumed_leaves, straight_leaves):
+        np.testing.assert_array_equal(a, b)
+    checkpointer.close()
