@@ -18,6 +18,8 @@ _TASKS: dict[str, tuple[str, str]] = {
     "blind_nav": ("envs_mjx.tasks.blind_nav", "BlindNav"),
     "bumps_2d": ("envs_mjx.tasks.bumps_2d", "Bumps2D"),
     "car_flag": ("envs_mjx.tasks.car_flag", "CarFlag"),
+    "blind_cube": ("envs_mjx.tasks.blind_cube", "BlindCube"),
+    "blind_pen": ("envs_mjx.tasks.blind_pen", "BlindPen"),
 }
 
 
