@@ -205,22 +205,10 @@ def select_render_geoms(mj_model: mujoco.MjModel, config: CameraConfig) -> np.nd
 # Each function takes per-geom arrays (G, ...) for geoms of one type, with `origin` the camera
 # position in each geom's frame (G, 3) and `ray` the three components (P, G) of every unit ray in
 # every geom's frame. It returns the distance to the first hit at x >= 0, or inf, shape (P, G).
+# No matmuls anywhere in the renderer: XLA on GPUs may run float32 dots in TF32 (about 1e-3
+# relative error), and tiny batched dots fuse badly; 3x3 products are written as broadcast sums.
 # The geometry follows MuJoCo's mj_ray conventions (planes are hit from their +z side only and
 # are finite when size > 0; rays that start inside a solid report the exit point).
-
-
-def _quadratic_roots(b, c, a=None):
-    """Non-negative roots of a x^2 + 2 b x + c = 0 (a = 1 if None), inf where none."""
-    det = b * b - (c if a is None else a * c)
-    root = jnp.sqrt(jnp.maximum(det, 0.0))
-    if a is None:
-        x0, x1 = -b - root, -b + root
-    else:
-        safe_a = jnp.where(a > _MINVAL, a, 1.0)
-        x0, x1 = (-b - root) / safe_a, (-b + root) / safe_a
-        det = jnp.where(a > _MINVAL, det, -1.0)
-    miss = det < _MINVAL
-    return (jnp.where(miss | (x0 < 0), jnp.inf, x0), jnp.where(miss | (x1 < 0), jnp.inf, x1))
 
 
 def _plane_distance(size, origin, ray):
@@ -237,27 +225,40 @@ def _plane_distance(size, origin, ray):
 def _sphere_distance(size, origin, ray):
     b = ray[0] * origin[:, 0] + ray[1] * origin[:, 1] + ray[2] * origin[:, 2]
     c = jnp.sum(origin * origin, axis=-1) - size[:, 0] ** 2
-    x0, x1 = _quadratic_roots(b, c)
-    return jnp.minimum(x0, x1)
+    # one root per ray: the entry, or the exit when the camera is inside (c < 0, per geom)
+    det = b * b - c
+    x = -b + jnp.where(c < 0, 1.0, -1.0) * jnp.sqrt(jnp.maximum(det, 0.0))
+    return jnp.where((det >= _MINVAL) & (x >= 0), x, jnp.inf)
 
 
 def _capsule_distance(size, origin, ray):
+    """One cylinder root and one cap-sphere root per ray. From outside, the first surface is the
+    side if the infinite cylinder's entry point lies between the ends, else the cap on the side
+    of that entry point (a ray cannot reach the capsule through the cylinder without crossing
+    that cap first). From inside (decided per geom), the same holds for the exit point."""
     radius, half = size[:, 0], size[:, 1]
     rx, ry, rz = ray
     px, py, pz = origin[:, 0], origin[:, 1], origin[:, 2]
-    # round side: the infinite cylinder, kept between the flat ends
-    x0, x1 = _quadratic_roots(rx * px + ry * py, px * px + py * py - radius**2, rx * rx + ry * ry)
-    side = jnp.where(jnp.isinf(x0), x1, x0)
-    best = jnp.where(jnp.abs(pz + side * rz) <= half, side, jnp.inf)
-    # end caps: spheres at z = +-half, only their outer halves count
-    b_centre = rx * px + ry * py + rz * pz
-    for sign in (1.0, -1.0):
-        b = b_centre - sign * half * rz
-        c = px * px + py * py + (pz - sign * half) ** 2 - radius**2
-        for x in _quadratic_roots(b, c):
-            outer = sign * (pz + x * rz) >= half
-            best = jnp.where(outer & (x < best), x, best)
-    return best
+    axial = pz - jnp.clip(pz, -half, half)
+    inside = px * px + py * py + axial * axial < radius**2          # (G,)
+    root_sign = jnp.where(inside, 1.0, -1.0)                        # exit or entry root
+    # round side: the infinite cylinder, a x^2 + 2 b x + c = 0
+    a = rx * rx + ry * ry
+    b = rx * px + ry * py
+    det = b * b - a * (px * px + py * py - radius**2)
+    slanted = a > _MINVAL
+    x = (-b + root_sign * jnp.sqrt(jnp.maximum(det, 0.0))) / jnp.where(slanted, a, 1.0)
+    z = pz + x * rz
+    on_side = slanted & (det >= _MINVAL) & (x >= 0) & (jnp.abs(z) <= half)
+    # the cap: at the side of the cylinder root, or for rays along the axis the one they face
+    along_axis = jnp.where(inside, 1.0, -1.0) * jnp.sign(rz)
+    cap = jnp.where(slanted, jnp.where(z >= 0, 1.0, -1.0), along_axis)
+    b_cap = rx * px + ry * py + rz * (pz - cap * half)
+    c_cap = px * px + py * py + (pz - cap * half) ** 2 - radius**2
+    det_cap = b_cap * b_cap - c_cap
+    x_cap = -b_cap + root_sign * jnp.sqrt(jnp.maximum(det_cap, 0.0))
+    on_cap = (det_cap >= _MINVAL) & (x_cap >= 0) & ((det >= 0) | ~slanted)
+    return jnp.where(on_side, x, jnp.where(on_cap, x_cap, jnp.inf))
 
 
 def _box_distance(size, origin, ray):
@@ -292,7 +293,8 @@ def _rays_in_geom_frames(dirs_cam, cam_xmat, geom_xmat):
     """Every camera-frame ray in every geom frame: three (P, G) arrays. Written as broadcasts
     of per-geom 3x3 products (not an einsum over pixels) so that XLA fuses them into the
     intersection arithmetic instead of materialising a (P, G, 3) array."""
-    cam_to_geom = jnp.einsum("gji,jk->gik", geom_xmat, cam_xmat)  # R_geom^T R_cam, (G, 3, 3)
+    # R_geom^T R_cam, (G, 3, 3)
+    cam_to_geom = jnp.sum(geom_xmat[:, :, :, None] * cam_xmat[None, :, None, :], axis=1)
     d0, d1, d2 = dirs_cam[:, 0:1], dirs_cam[:, 1:2], dirs_cam[:, 2:3]
     return tuple(d0 * cam_to_geom[:, i, 0] + d1 * cam_to_geom[:, i, 1] + d2 * cam_to_geom[:, i, 2]
                  for i in range(3))
@@ -306,7 +308,7 @@ def primitive_hits(scene, cam_pos, cam_xmat, dirs_cam):
         if start == stop:
             continue
         xmat, xpos = scene.xmat[start:stop], scene.xpos[start:stop]
-        origin = jnp.einsum("gji,gj->gi", xmat, cam_pos - xpos)
+        origin = jnp.sum(xmat * (cam_pos - xpos)[:, :, None], axis=1)  # R_geom^T (cam - geom)
         ray = _rays_in_geom_frames(dirs_cam, cam_xmat, xmat)
         distance = _DISTANCE_FNS[kind](scene.size[start:stop], origin, ray)
         distance = jnp.where(scene.visible[start:stop], distance, jnp.inf)

@@ -217,6 +217,39 @@ def test_hits_match_mj_ray(scene, survey, method):
     np.testing.assert_allclose(hits.normal.reshape(-1, 3), normal, atol=1e-3)
 
 
+PRIMITIVES = {"plane": "0.6 0.4 0.1", "sphere": "0.25", "capsule": "0.15 0.3",
+              "box": "0.3 0.2 0.1"}
+
+
+@pytest.mark.parametrize("kind", list(PRIMITIVES))
+def test_primitive_intersections_match_mj_ray_from_anywhere(kind):
+    """Random rays from outside, inside, above the ends and along the axis of one geom at the
+    origin, against C MuJoCo (covers the renderer's own ray-primitive code path by path)."""
+    m = mujoco.MjModel.from_xml_string(
+        f'<mujoco><worldbody><geom type="{kind}" size="{PRIMITIVES[kind]}"/></worldbody>'
+        f'</mujoco>')
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(0)
+    n = 600
+    origin = rng.uniform(-1, 1, (n, 3)) * rng.choice([0.15, 1.0, 2.0], (n, 1))
+    aimed = rng.uniform(-0.3, 0.3, (n, 3)) - origin
+    ray = np.where(rng.uniform(size=(n, 1)) < 0.6, aimed, rng.normal(size=(n, 3)))
+    ray[: n // 20] = [0.0, 0.0, 1.0]
+    ray[: n // 40] *= -1
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    expected = np.array([mujoco.mj_ray(m, d, o, r, None, 1, -1, np.zeros(1, np.int32))
+                         for o, r in zip(origin, ray)])
+    fn = render._DISTANCE_FNS[render.RENDER_TYPES.index(int(m.geom_type[0]))]
+    size = jnp.asarray(m.geom_size, jnp.float32)
+    ours = jax.jit(jax.vmap(lambda o, r: fn(size, o[None], tuple(c[None, None] for c in r))))(
+        jnp.asarray(origin, jnp.float32), jnp.asarray(ray, jnp.float32))
+    ours = np.where(np.isinf(ours[:, 0, 0]), -1.0, ours[:, 0, 0])
+    assert 0.2 < (expected >= 0).mean() < 0.9   # plenty of hits and misses
+    np.testing.assert_array_equal(ours >= 0, expected >= 0)
+    np.testing.assert_allclose(ours, expected, atol=1e-4)
+
+
 def test_primitive_and_mjx_paths_agree(survey):
     (_, image_a, hits_a), (_, image_b, hits_b) = (survey[k] for k in render.METHODS)
     np.testing.assert_array_equal(hits_a.geom_id, hits_b.geom_id)
