@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import pathlib
 import sys
 import types
@@ -82,10 +83,14 @@ def _parse_int(text: str) -> int:
     try:
         return int(text.replace("_", ""))
     except ValueError:
+        pass
+    try:
         value = float(text)            # accept 1e6
-        if not value.is_integer():
-            raise ValueError(f"{text!r} is not an integer") from None
-        return int(value)
+    except ValueError:
+        value = math.nan
+    if not value.is_integer():
+        raise ValueError(f"{text!r} is not an integer")
+    return int(value)
 
 
 def parse_typed(text: str, hint):

@@ -212,10 +212,9 @@ def abstract_run_state(setup: Setup, seeds=None):
 
 
 def _transition(setup: Setup, env_state: core.EnvState, action: jax.Array) -> dict:
-    """The stored step: o_t (spec keys only), a_t (zero at is_last), r_t and the flags."""
+    """The stored step: o_t (spec keys but log_*), a_t (zero at is_last), r_t and the flags."""
     is_last = env_state.is_last
-    obs = {stream: {key: env_state.obs[stream][key] for key in setup.task.obs_spec.stream(stream)}
-           for stream in core.STREAMS}
+    obs = replay_lib.select_stored(setup.task.obs_spec, env_state.obs)
     return {"obs": obs, "action": jnp.where(is_last[:, None], 0.0, action),
             "reward": env_state.reward, "is_first": env_state.is_first, "is_last": is_last,
             "is_terminal": env_state.is_terminal}
@@ -423,8 +422,24 @@ def eval_keys(seeds, env_step: int) -> jax.Array:
         seed_keys(seeds))
 
 
+RENDER_BATCH = 16  # frames rendered per call: bounds the renderer's memory for long episodes
+
+
 def make_render(setup: Setup):
+    """jit(vmap) of ``task.render`` over a fixed batch of ``RENDER_BATCH`` env states."""
     return jax.jit(jax.vmap(setup.task.render))
+
+
+def render_frames(render, states, visible) -> np.ndarray:
+    """uint8 (T', H, W, 3): the frames of ``states`` (leading time axis) where ``visible``."""
+    index = np.flatnonzero(np.asarray(visible))
+    frames = []
+    for begin in range(0, len(index), RENDER_BATCH):
+        chosen = index[begin:begin + RENDER_BATCH]
+        padded = np.pad(chosen, (0, RENDER_BATCH - len(chosen)), mode="edge")
+        batch = jax.tree.map(lambda x: x[padded], states)
+        frames.append(np.asarray(render(batch))[:len(chosen)])
+    return np.concatenate(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
 
 
 # --------------------------------------------------------------------------------------------
@@ -563,8 +578,9 @@ def run_evaluation(setup: Setup, compiled: Compiled, state: RunState, logger) ->
     if frames is not None:
         states, visible = frames
         first_seed = jax.tree.map(lambda x: x[0], states)
-        rgb = np.asarray(compiled.render(first_seed))[np.asarray(visible[0])]
-        logger.write_video("eval_target", step, rgb, setup.run.video_fps)
+        rgb = render_frames(compiled.render, first_seed, visible[0])
+        if len(rgb):
+            logger.write_video("eval_target", step, rgb, setup.run.video_fps)
     return results
 
 

@@ -10,8 +10,8 @@ step of all envs is one contiguous row write). All envs insert together, so one 
 a leading seed axis is added by ``jax.vmap`` like everywhere else.
 
 A stored step is ``{"obs": {"target": {...}, "privileged": {...}}, "action", "reward", "is_first",
-"is_last", "is_terminal"}`` with the observation keys of the env's ``ObsSpec`` only (``log_*`` and
-``sim_state`` are not part of the spec, so they never enter the replay).
+"is_last", "is_terminal"}`` with the observation keys of the env's ``ObsSpec`` except ``log_*``
+(``sim_state`` lives in the env's info, outside the observations).
 """
 
 from __future__ import annotations
@@ -35,11 +35,25 @@ class Replay:
     filled: jax.Array    # int32 (): written slots per env, <= capacity
 
 
+def stored_keys(obs_spec: ObsSpec) -> dict[str, tuple[str, ...]]:
+    """Per stream, the observation keys the replay stores: every spec key except ``log_*``
+    (logging-only keys never reach the agent or the replay, tasks.md §1)."""
+    return {stream: tuple(key for key in obs_spec.stream(stream) if not key.startswith("log_"))
+            for stream in STREAMS}
+
+
+def select_stored(obs_spec: ObsSpec, obs: dict) -> dict:
+    """The part of an observation dict that the replay stores."""
+    return {stream: {key: obs[stream][key] for key in keys}
+            for stream, keys in stored_keys(obs_spec).items()}
+
+
 def step_spec(obs_spec: ObsSpec, action_spec: ActionSpec) -> dict:
     """Shape and dtype of one stored step (no batch axis), as ``jax.ShapeDtypeStruct`` leaves."""
     sds = jax.ShapeDtypeStruct
-    obs = {stream: {key: sds(spec.shape, spec.dtype) for key, spec in
-                    obs_spec.stream(stream).items()} for stream in STREAMS}
+    obs = {stream: {key: sds(obs_spec.stream(stream)[key].shape,
+                             obs_spec.stream(stream)[key].dtype) for key in keys}
+           for stream, keys in stored_keys(obs_spec).items()}
     step = {"obs": obs, "action": sds(action_spec.shape, jnp.float32),
             "reward": sds((), jnp.float32)}
     step.update({key: sds((), jnp.bool_) for key in FLAG_KEYS})

@@ -138,3 +138,13 @@ def test_capacity_and_bytes():
     replay = filled_replay(3)
     leaves = jax.tree.leaves(replay.steps)
     assert all(x.shape[:2] == (CAPACITY, NUM_ENVS) for x in leaves)
+
+
+def test_log_keys_are_not_stored():
+    spec = core.ObsSpec.from_keys(pos=core.vector(2, "target"),
+                                  log_camera=core.image(8, 8, "privileged"))
+    assert replay_lib.stored_keys(spec) == {"target": ("pos",), "privileged": ()}
+    stored = replay_lib.step_spec(spec, ACTION_SPEC)["obs"]
+    assert stored == {"target": {"pos": jax.ShapeDtypeStruct((2,), jnp.float32)},
+                      "privileged": {}}
+    assert replay_lib.bytes_per_step(spec, ACTION_SPEC) == 8 + 12 + 4 + 3
