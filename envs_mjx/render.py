@@ -22,9 +22,19 @@ MuJoCo's ``mj_ray``):
   arrays of shape (worlds, pixels, geoms, 3) in memory. Here the per-geom work (camera origin in
   the geom frame, camera-to-geom rotation) is done once per geom, the per-pixel work is plain
   broadcast arithmetic that XLA fuses into one kernel ending in a (distance, index) reduction, rays
-  are unit length (so the sphere quadratics need no division) and boxes use the slab test.
+  are unit length (so the sphere quadratics need no division), spheres are intersected in the
+  camera frame, spheres and capsules solve for one root per surface (entry, or exit when the
+  camera is inside), and boxes use the slab test.
 
 Both then share one shading step, which recomputes the normal of the nearest hit only.
+
+Besides ``Camera(...)(mjx_model, data)`` and :func:`render_cameras`: ``Camera.render_pose`` renders
+from an explicit pose (tracking cameras computed by env code), ``Camera.hits`` returns per-ray
+distances, geom ids and normals (occlusion tests), :func:`look_at_xyaxes` authors fixed cameras
+and :func:`ensure_material` works around ``mjx.ray``'s failure on models without a material.
+Note that after ``mjx.step`` the data's geom and camera poses belong to the state before the
+step (MuJoCo computes them in the forward pass that precedes integration); call
+``mjx.kinematics`` and ``mjx.camlight`` first if an image must match the new ``qpos`` exactly.
 """
 
 from __future__ import annotations
@@ -308,8 +318,13 @@ def primitive_hits(scene, cam_pos, cam_xmat, dirs_cam):
         if start == stop:
             continue
         xmat, xpos = scene.xmat[start:stop], scene.xpos[start:stop]
-        origin = jnp.sum(xmat * (cam_pos - xpos)[:, :, None], axis=1)  # R_geom^T (cam - geom)
-        ray = _rays_in_geom_frames(dirs_cam, cam_xmat, xmat)
+        if RENDER_TYPES[kind] == _GeomType.mjGEOM_SPHERE:
+            # rotation-invariant: intersect in the camera frame, no per-pixel rotation at all
+            origin = jnp.sum(cam_xmat * (cam_pos - xpos)[:, :, None], axis=1)
+            ray = tuple(dirs_cam[:, i:i + 1] for i in range(3))
+        else:
+            origin = jnp.sum(xmat * (cam_pos - xpos)[:, :, None], axis=1)  # R_geom^T (cam - x)
+            ray = _rays_in_geom_frames(dirs_cam, cam_xmat, xmat)
         distance = _DISTANCE_FNS[kind](scene.size[start:stop], origin, ray)
         distance = jnp.where(scene.visible[start:stop], distance, jnp.inf)
         nearest, index = _nearest(distance, start)
