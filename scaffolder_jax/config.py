@@ -1,0 +1,404 @@
+"""Typed, frozen configuration: model sizes, method presets and per-task settings.
+
+Every number here comes from spec/algorithm.md (section numbers in comments). The config is a tree
+of frozen dataclasses so that dotted overrides (``rssm.deter=64``, ``actor_opt.lr=1e-4``) can be
+applied generically with :func:`apply_overrides`.
+
+A method preset is data (:class:`MethodConfig`): a handful of switches (spec §6.1) that the agent
+reads. Nothing subclasses anything per method.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+# --------------------------------------------------------------------------------------------
+# Leaves of the config tree
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RSSMConfig:
+    deter: int = 4096
+    units: int = 1024
+    stoch: int = 32
+    classes: int = 32
+    unimix: float = 0.01
+    action_clip: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    mlp_layers: int = 5
+    mlp_units: int = 1024
+    cnn_depth: int = 96
+    minres: int = 4
+    symlog_inputs: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class DecoderConfig:
+    mlp_layers: int = 5
+    mlp_units: int = 1024
+    cnn_depth: int = 96
+    minres: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class HeadConfig:
+    """An MLP head: ``layers`` x Dense(``units``) then a distribution output layer."""
+
+    layers: int = 5
+    units: int = 1024
+    norm: bool = True
+    outscale: float = 1.0
+    bins: int = 255
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorConfig:
+    layers: int = 5
+    units: int = 1024
+    outscale: float = 1.0
+    minstd: float = 0.1
+    maxstd: float = 1.0
+    unimix: float = 0.01
+    entropy: float = 3e-4  # actent (spec §3.1)
+    # "auto": backprop for continuous actions, reinforce for discrete ones (spec §3.4).
+    grad: str = "auto"
+
+
+@dataclasses.dataclass(frozen=True)
+class CriticConfig:
+    layers: int = 5
+    units: int = 1024
+    outscale: float = 0.0
+    bins: int = 255
+    slowreg: float = 1.0
+    slow_fraction: float = 0.02
+    slow_update_every: int = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class OptConfig:
+    lr: float = 1e-4
+    eps: float = 1e-8
+    clip: float = 1000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class LossScales:
+    dyn: float = 0.5
+    rep: float = 0.1
+    image: float = 1.0
+    vector: float = 1.0
+    reward: float = 1.0
+    cont: float = 1.0
+    embed: float = 1.0
+    actor: float = 1.0
+    critic: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RetNormConfig:
+    decay: float = 0.99
+    max: float = 1.0
+    perclo: float = 5.0
+    perchi: float = 95.0
+
+
+# --------------------------------------------------------------------------------------------
+# Method switches (spec §6.1)
+# --------------------------------------------------------------------------------------------
+
+STATE_INPUTS = ("deter", "stoch", "full_deter", "full_stoch")
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodConfig:
+    """The switches of spec §6.1. Key selections are ``"target"`` (o⁻), ``"full"`` (o⁺), or an
+    explicit tuple of observation key names."""
+
+    name: str = "scaffolder"
+    arch: str = "dual"                      # dual: two WMs, four behaviour nets; single: one each
+    enc_keys: Any = "target"                # what the target (or only) WM encodes
+    full_enc_keys: Any = "full"             # what the scaffolded WM encodes (dual only)
+    dec_keys: Any = "full"                  # what D⁻ reconstructs
+    full_dec_keys: Any = "full"             # what D⁺ reconstructs (dual only)
+    pred_embed: bool = True                 # the embed head ("transdecoder") exists
+    train_policy_in_full_wm: bool = True    # π⁻ by NLI (else imagined in the target WM)
+    critic_inputs: tuple = STATE_INPUTS     # inputs of the π⁻ critic v
+    full_policy_rollout_every: int = 1      # 0: π⁺ neither collects nor trains
+    model_opt_shared: bool = True           # one optimiser and one clip for both WMs
+    bc_weight: float = 0.0                  # DreamerV3+BC term weight β
+    guided_keep_until: float | None = None  # fraction of the budget; None = off
+    eval_obs: str = "target"                # "target" or "full": what the evaluated policy sees
+
+
+def _preset(**changes) -> MethodConfig:
+    return dataclasses.replace(MethodConfig(), **changes)
+
+
+_SINGLE = dict(arch="single", pred_embed=False, train_policy_in_full_wm=False,
+               critic_inputs=("deter", "stoch"), full_policy_rollout_every=0)
+
+METHOD_PRESETS: dict[str, MethodConfig] = {
+    "scaffolder": _preset(name="scaffolder"),
+    "dreamerv3": _preset(name="dreamerv3", enc_keys="target", dec_keys="target", **_SINGLE),
+    "dreamerv3_privileged": _preset(name="dreamerv3_privileged", enc_keys="full",
+                                    dec_keys="full", eval_obs="full", **_SINGLE),
+    "informed_dreamer": _preset(name="informed_dreamer", enc_keys="target", dec_keys="full",
+                                **_SINGLE),
+    "dreamerv3_bc": _preset(name="dreamerv3_bc", pred_embed=False, train_policy_in_full_wm=False,
+                            critic_inputs=("deter", "stoch"), dec_keys="target",
+                            model_opt_shared=False, bc_weight=0.01),
+    "guided_obs": _preset(name="guided_obs", enc_keys="full", dec_keys="full",
+                          guided_keep_until=0.5, **_SINGLE),
+    "no_scaff_wm": _preset(name="no_scaff_wm", train_policy_in_full_wm=False,
+                           critic_inputs=("deter", "stoch")),
+    "no_scaff_critic": _preset(name="no_scaff_critic", critic_inputs=("deter", "stoch")),
+    "no_scaff_explore": _preset(name="no_scaff_explore", full_policy_rollout_every=0),
+    "no_scaff_repr": _preset(name="no_scaff_repr", dec_keys="target"),
+}
+METHODS = tuple(METHOD_PRESETS)
+
+
+def validate_method(method: MethodConfig) -> None:
+    """Reject switch combinations the spec calls invalid (§4.4, §6.1)."""
+    def fail(msg):
+        raise ValueError(f"invalid method config {method.name!r}: {msg}")
+
+    if method.arch not in ("dual", "single"):
+        fail(f"arch must be 'dual' or 'single', got {method.arch!r}")
+    if method.eval_obs not in ("target", "full"):
+        fail(f"eval_obs must be 'target' or 'full', got {method.eval_obs!r}")
+    unknown = [name for name in method.critic_inputs if name not in STATE_INPUTS]
+    if unknown or not method.critic_inputs:
+        fail(f"critic_inputs {method.critic_inputs} must be a non-empty subset of {STATE_INPUTS}")
+    uses_full_state = any(name.startswith("full_") for name in method.critic_inputs)
+    if method.arch == "single":
+        if method.pred_embed or method.train_policy_in_full_wm or uses_full_state:
+            fail("a single-WM method has no scaffolded WM: pred_embed, train_policy_in_full_wm "
+                 "and full_* critic inputs need arch='dual'")
+        if method.full_policy_rollout_every or method.bc_weight:
+            fail("a single-WM method has no exploration policy (full_policy_rollout_every, "
+                 "bc_weight need arch='dual')")
+    else:
+        if method.enc_keys != "target":
+            fail("with arch='dual' the target WM must encode o⁻ (enc_keys='target')")
+        if method.train_policy_in_full_wm and not method.pred_embed:
+            fail("train_policy_in_full_wm=True (NLI) needs the embed head (pred_embed=True)")
+        if not method.train_policy_in_full_wm and uses_full_state:
+            fail("train_policy_in_full_wm=False imagines only s⁻, so critic_inputs must be "
+                 "('deter', 'stoch')")
+        if method.guided_keep_until is not None:
+            fail("guided observability is a single-WM method (arch='single')")
+        if method.bc_weight and not method.full_policy_rollout_every:
+            fail("bc_weight > 0 needs the teacher π⁺ (full_policy_rollout_every=1)")
+    if method.bc_weight < 0:
+        fail(f"bc_weight must be >= 0, got {method.bc_weight}")
+    if method.guided_keep_until is not None:
+        if not method.guided_keep_until > 0:
+            fail(f"guided_keep_until must be > 0 or None, got {method.guided_keep_until}")
+        if method.enc_keys != "full":
+            fail("guided observability drops privileged inputs, so enc_keys must be 'full'")
+    if method.eval_obs == "full" and method.enc_keys != "full":
+        fail("eval_obs='full' needs an encoder that reads o⁺ (enc_keys='full')")
+
+
+# --------------------------------------------------------------------------------------------
+# Model sizes (spec §10)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SizeConfig:
+    deter: int
+    rssm_units: int
+    head_layers: int
+    head_units: int
+    cnn_depth: int
+    enc_mlp_layers: int = 5
+    enc_mlp_units: int = 1024
+    stoch: int = 32
+    classes: int = 32
+
+
+SIZES: dict[str, SizeConfig] = {
+    # CPU tests only: tiny everything, including 4 x 4 latents.
+    "debug": SizeConfig(32, 32, 1, 32, 4, enc_mlp_layers=2, enc_mlp_units=32, stoch=4, classes=4),
+    "xsmall": SizeConfig(256, 256, 1, 256, 24),
+    "small": SizeConfig(512, 512, 2, 512, 32),
+    "medium": SizeConfig(1024, 640, 3, 640, 48),
+    "large": SizeConfig(2048, 768, 4, 768, 64),
+    "xlarge": SizeConfig(4096, 1024, 5, 1024, 96),
+}
+
+
+# --------------------------------------------------------------------------------------------
+# Per-task settings (spec §11)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSettings:
+    size: str
+    train_ratio: int
+    budget: int
+    horizon: int = 333
+    replay_size: int = 1_000_000
+    eval_every: int = 15_000
+    eval_episodes: int = 15
+    num_envs: int = 4
+    expl_until: int = 0
+    batch_size: int = 16
+    batch_length: int = 64
+    imag_horizon: int = 15
+    encoder_mlp_units: int = 1024   # noisy_monkey: 256 (dual_encoder.mlp_units)
+
+    @property
+    def effective_replay_size(self) -> int:
+        """The replay never holds more than the budget (spec §11)."""
+        return min(self.replay_size, self.budget)
+
+
+TASK_SETTINGS: dict[str, TaskSettings] = {
+    "blind_pick": TaskSettings("small", 512, 500_000),
+    "blind_locomotion": TaskSettings("small", 512, 500_000),
+    "blind_deaf_piano": TaskSettings("large", 512, 500_000, horizon=6),
+    "blind_pen": TaskSettings("large", 16, 5_000_000),
+    "blind_cube": TaskSettings("large", 16, 5_000_000),
+    "noisy_monkey": TaskSettings("large", 16, 5_000_000, num_envs=1, encoder_mlp_units=256),
+    "wrist_pick_place": TaskSettings("small", 512, 250_000),
+    "occluded_pick_place": TaskSettings("small", 512, 250_000),
+    "visual_pen": TaskSettings("large", 16, 1_000_000, replay_size=500_000,
+                               expl_until=500_000),
+    "visual_cube": TaskSettings("large", 16, 1_000_000, replay_size=500_000),
+    "blind_nav": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
+    "bumps_2d": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
+    "car_flag": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
+}
+
+
+# --------------------------------------------------------------------------------------------
+# The agent config
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    method: MethodConfig = MethodConfig()
+    size: str = "xlarge"
+    rssm: RSSMConfig = RSSMConfig()
+    encoder: EncoderConfig = EncoderConfig()
+    decoder: DecoderConfig = DecoderConfig()
+    reward_head: HeadConfig = HeadConfig(outscale=0.0)
+    cont_head: HeadConfig = HeadConfig(outscale=1.0)
+    embed_head: HeadConfig = HeadConfig(layers=3, norm=False)
+    actor: ActorConfig = ActorConfig()
+    critic: CriticConfig = CriticConfig()
+    model_opt: OptConfig = OptConfig(lr=1e-4, eps=1e-8, clip=1000.0)
+    actor_opt: OptConfig = OptConfig(lr=3e-5, eps=1e-5, clip=100.0)
+    critic_opt: OptConfig = OptConfig(lr=3e-5, eps=1e-5, clip=100.0)
+    loss_scales: LossScales = LossScales()
+    dyn_free: float = 1.0
+    rep_free: float = 1.0
+    retnorm: RetNormConfig = RetNormConfig()
+    horizon: int = 333
+    return_lambda: float = 0.95
+    imag_horizon: int = 15
+    batch_size: int = 16
+    batch_length: int = 64
+    budget: int = 1_000_000        # env steps; only the guided_obs schedule reads it
+    precision: str = "bfloat16"    # "bfloat16" compute with float32 params, or "float32"
+    # Observation keys no encoder or decoder ever reads (RMA+'s simulator state, spec tasks §1);
+    # keys starting with "log_" are always ignored as well.
+    ignore_keys: tuple = ("sim_state",)
+
+    @property
+    def discount(self) -> float:
+        return 1.0 - 1.0 / self.horizon
+
+
+def apply_size(config: AgentConfig, size: str) -> AgentConfig:
+    """Override deter, every cnn_depth, and the units/layers of every head (spec §10)."""
+    if size not in SIZES:
+        raise ValueError(f"unknown model size {size!r}; valid sizes: {', '.join(SIZES)}")
+    s = SIZES[size]
+    heads = dict(layers=s.head_layers, units=s.head_units)
+    rep = dataclasses.replace
+    enc_units = min(config.encoder.mlp_units, s.enc_mlp_units)  # keeps noisy_monkey's 256
+    return rep(
+        config, size=size,
+        rssm=rep(config.rssm, deter=s.deter, units=s.rssm_units, stoch=s.stoch,
+                 classes=s.classes),
+        encoder=rep(config.encoder, cnn_depth=s.cnn_depth, mlp_layers=s.enc_mlp_layers,
+                    mlp_units=enc_units),
+        decoder=rep(config.decoder, cnn_depth=s.cnn_depth, mlp_layers=s.enc_mlp_layers,
+                    mlp_units=s.enc_mlp_units),
+        reward_head=rep(config.reward_head, **heads), cont_head=rep(config.cont_head, **heads),
+        embed_head=rep(config.embed_head, **heads), actor=rep(config.actor, **heads),
+        critic=rep(config.critic, **heads))
+
+
+def make_agent_config(method: str, size: str | None = None, task: str | None = None,
+                      **task_settings) -> AgentConfig:
+    """The AgentConfig of ``method`` at model ``size`` (None: the task's size) for ``task``.
+
+    ``task_settings`` override fields of the task's :class:`TaskSettings` (e.g. ``horizon=6``).
+    Task settings apply first, the size second (spec §10: the size wins).
+    """
+    if method not in METHOD_PRESETS:
+        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    settings = task_settings_for(task, **task_settings)
+    size = size or (settings.size if settings else None)
+    if size is None:
+        raise ValueError("make_agent_config needs a size when no task is given; valid sizes: "
+                         f"{', '.join(SIZES)}")
+    config = AgentConfig(method=METHOD_PRESETS[method])
+    if settings is not None:
+        config = dataclasses.replace(
+            config, horizon=settings.horizon, imag_horizon=settings.imag_horizon,
+            batch_size=settings.batch_size, batch_length=settings.batch_length,
+            budget=settings.budget,
+            encoder=dataclasses.replace(config.encoder, mlp_units=settings.encoder_mlp_units))
+    config = apply_size(config, size)
+    validate_method(config.method)
+    return config
+
+
+def task_settings_for(task: str | None, **overrides) -> TaskSettings | None:
+    if task is None:
+        if overrides:
+            raise ValueError(f"task settings {sorted(overrides)} given without a task")
+        return None
+    if task not in TASK_SETTINGS:
+        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_SETTINGS)}")
+    settings = TASK_SETTINGS[task]
+    fields = {f.name for f in dataclasses.fields(settings)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown task setting(s) {unknown}; valid: {sorted(fields)}")
+    return dataclasses.replace(settings, **overrides)
+
+
+def apply_overrides(config, overrides: dict[str, Any]):
+    """Replace dotted fields: ``{"rssm.deter": 64, "method.bc_weight": 0.1}``."""
+    for dotted, value in overrides.items():
+        config = _replace_dotted(config, dotted.split("."), value, dotted)
+    if isinstance(config, AgentConfig):
+        validate_method(config.method)
+    return config
+
+
+def _replace_dotted(node, path: list[str], value, dotted: str):
+    if not dataclasses.is_dataclass(node):
+        raise ValueError(f"override {dotted!r}: {type(node).__name__} has no fields")
+    names = [f.name for f in dataclasses.fields(node)]
+    if path[0] not in names:
+        raise ValueError(f"override {dotted!r}: no field {path[0]!r} in "
+                         f"{type(node).__name__}; valid: {names}")
+    if len(path) > 1:
+        value = _replace_dotted(getattr(node, path[0]), path[1:], value, dotted)
+    return dataclasses.replace(node, **{path[0]: value})

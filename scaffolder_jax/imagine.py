@@ -1,0 +1,99 @@
+"""Imagination: plain Dreamer rollouts in one world model, and Nested Latent Imagination (NLI,
+spec §4.2), both as ``lax.scan`` over the horizon.
+
+Each returns ``(traj, actor_dist, rewards)``: ``traj`` holds the named state parts, ``action``,
+``cont`` (c₀ = 1 − is_terminal of the start, then the continue head's mode) and ``weight``, all
+with a leading H + 1 axis; ``actor_dist`` the actor's outputs at every state; ``rewards`` r₁…r_H.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from scaffolder_jax import dists, rssm as rssm_lib
+from scaffolder_jax.behavior import Actor, named_state, trajectory_weights
+from scaffolder_jax.world_model import WorldModel
+
+f32 = jnp.float32
+
+
+def _continues(wm: WorldModel, wm_params, feats, start_terminal):
+    """c₀ = 1 − is_terminal(start); c_t = mode of the continue head (hard, no gradient)."""
+    cont = dists.binary_mode(wm.cont_logit(wm_params, feats))
+    first = 1.0 - start_terminal.astype(f32)
+    return jnp.concatenate([first[None], cont[1:]], 0)
+
+
+def imagine_noise_shapes(wm: WorldModel, batch: int, horizon: int) -> dict:
+    return rssm_lib.imagine_noise_shapes(wm.rssm, batch, wm.action_size, horizon)
+
+
+def imagine(wm: WorldModel, wm_params, actor: Actor, actor_params, start: dict, start_terminal,
+            horizon: int, noise: dict, prefix: str, discount: float):
+    """Standard imagination in ``wm`` from its posterior ``start`` (N, ...).
+
+    ``prefix`` names the state parts: "" for s⁻ (target WM), "full_" for s⁺ (scaffolded WM).
+    The actor must read exactly these parts. ``noise``: :func:`imagine_noise_shapes`.
+    """
+    act = actor.policy(actor_params)
+    policy = lambda state, k: act(named_state(state, prefix), k)  # noqa: E731
+    states, actions, actor_dist = rssm_lib.imagine(wm.rssm, wm_params["rssm"], start, policy,
+                                                   horizon, noise)
+    feats = rssm_lib.feat(states)
+    rewards = wm.reward(wm_params, feats)[1:]
+    traj = {**named_state(states, prefix), "action": actions}
+    traj["cont"] = _continues(wm, wm_params, feats, start_terminal)
+    traj["weight"] = trajectory_weights(traj["cont"], discount)
+    return traj, actor_dist, rewards
+
+
+def nested_noise_shapes(target_wm: WorldModel, batch: int, horizon: int) -> dict:
+    """Uniform noise of NLI: scaffolded prior samples, target posterior samples, actions."""
+    r = target_wm.rssm
+    return {"full_latent": (horizon, batch, r.stoch, r.classes),
+            "post_latent": (horizon, batch, r.stoch, r.classes),
+            "action": (horizon + 1, batch, target_wm.action_size)}
+
+
+def imagine_nested(target_wm: WorldModel, target_params, full_wm: WorldModel, full_params,
+                   actor: Actor, actor_params, start: dict, full_start: dict, start_terminal,
+                   horizon: int, noise: dict, discount: float, embed_override=None):
+    """NLI (spec §4.2). Per step t = 0 … H−1:
+
+    1. s⁺_{t+1} from the scaffolded prior on (s⁺_t, a_t);
+    2. ê⁻_{t+1} = mean of the embed head on s⁺_{t+1};
+    3. s⁻_{t+1} from the target *posterior* on (s⁻_t, a_t, ê⁻_{t+1}), no reset;
+    4. a_{t+1} ~ π⁻(sg(s⁻_{t+1})).
+    Rewards and continues come from R⁺, C⁺ on s⁺. ``noise``: :func:`nested_noise_shapes`.
+    ``embed_override`` (H, N, E) replaces ê⁻ (tests only: with real target embeddings the target
+    chain must equal ``observe`` given the same ``post_latent`` noise).
+    """
+    act = actor.policy(actor_params)
+    action0, dist0 = act(named_state(start), noise["action"][0])
+    t_rssm, t_rssm_params = target_wm.cell(target_params)
+    f_rssm, f_rssm_params = full_wm.cell(full_params)
+
+    def step(carry, xs):
+        state, full_state, action = carry
+        full_noise, post_noise, action_noise, real_embed = xs
+        full_state = rssm_lib.img_step(f_rssm, f_rssm_params, full_state, action, full_noise)
+        if real_embed is None:
+            embed = full_wm.predict_embed(full_params, rssm_lib.feat(full_state))
+        else:
+            embed = real_embed
+        state = rssm_lib.post_step(t_rssm, t_rssm_params, state, action, embed, post_noise)
+        action, dist = act(named_state(state), action_noise)
+        return (state, full_state, action), (state, full_state, action, dist)
+
+    xs = (noise["full_latent"], noise["post_latent"], noise["action"][1:], embed_override)
+    _, rest = jax.lax.scan(step, (start, full_start, action0), xs)
+    stack = lambda first, later: jnp.concatenate([first[None], later], 0)  # noqa: E731
+    states, full_states, actions, actor_dist = jax.tree.map(
+        stack, (start, full_start, action0, dist0), rest)
+    full_feats = rssm_lib.feat(full_states)
+    rewards = full_wm.reward(full_params, full_feats)[1:]
+    traj = {**named_state(states), **named_state(full_states, "full_"), "action": actions}
+    traj["cont"] = _continues(full_wm, full_params, full_feats, start_terminal)
+    traj["weight"] = trajectory_weights(traj["cont"], discount)
+    return traj, actor_dist, rewards
