@@ -20,6 +20,9 @@ _TASKS: dict[str, tuple[str, str]] = {
     "car_flag": ("envs_mjx.tasks.car_flag", "CarFlag"),
     "blind_cube": ("envs_mjx.tasks.blind_cube", "BlindCube"),
     "blind_pen": ("envs_mjx.tasks.blind_pen", "BlindPen"),
+    "blind_pick": ("envs_mjx.tasks.blind_pick", "BlindPick"),
+    "wrist_pick_place": ("envs_mjx.tasks.pick_place", "WristPickPlace"),
+    "occluded_pick_place": ("envs_mjx.tasks.pick_place", "OccludedPickPlace"),
 }
 
 

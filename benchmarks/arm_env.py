@@ -1,0 +1,128 @@
+"""Env steps per second of the MJX arm tasks (blind_pick, wrist_pick_place, occluded_pick_place).
+
+    python -m benchmarks.arm_env --out DIR [--tasks blind_pick,wrist_pick_place,...]
+        [--envs 1024] [--variants cameras,physics] [--steps 50] [--repeats 2]
+
+For every (task, env count, variant) it builds the task through the training wrappers (episode
+statistics, delayed auto-reset, vmap), jits one ``lax.scan`` of STEPS env steps with uniform
+random actions drawn inside the scan, runs it once to compile and warm up, then times REPEATS
+further runs (``block_until_ready``) and reports the fastest. One env step is 20 physics steps
+(25 Hz control) plus, in the ``cameras`` variant, every camera of the task (three 32x32 images
+for blind_pick, three 64x64 for the pick-and-place tasks; auto-resets render their first frame
+too). The ``physics`` variant is the same env with ``render_cameras=False`` (zero images), which
+splits the step time into physics and rendering. Each result is one JSON line, printed and
+appended to DIR/arm_env.jsonl as soon as it is measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import json
+import pathlib
+import shlex
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import notes to stdout
+    from envs_mjx import make
+    from envs_mjx.core import wrap_for_training
+
+TASKS = ("blind_pick", "wrist_pick_place", "occluded_pick_place")
+VARIANTS = ("cameras", "physics")
+
+
+def _rollout_fn(env, steps: int):
+    def body(carry, key):
+        state, reward_sum = carry
+        state = env.step(state, env.action_spec.sample(key, env.batch_shape))
+        return (state, reward_sum + state.reward.sum()), None
+
+    def rollout(state, key):
+        (state, reward_sum), _ = jax.lax.scan(body, (state, jnp.zeros(())),
+                                              jax.random.split(key, steps))
+        return state, reward_sum
+
+    return jax.jit(rollout)
+
+
+def measure(task: str, variant: str, num_envs: int, steps: int, repeats: int) -> dict:
+    start = time.perf_counter()
+    env = wrap_for_training(make(task, render_cameras=variant == "cameras"), num_envs=num_envs)
+    build_s = time.perf_counter() - start
+    # A jitted reset gives the state the exact dtypes the rollout returns, so the timed calls
+    # reuse the warm-up's executable.
+    state = jax.block_until_ready(jax.jit(env.reset)(jax.random.key(0)))
+    rollout = _rollout_fn(env, steps)
+    start = time.perf_counter()
+    state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))  # compile + warm-up
+    compile_s = time.perf_counter() - start
+    times = []
+    for repeat in range(repeats):
+        start = time.perf_counter()
+        state, reward_sum = jax.block_until_ready(rollout(state, jax.random.key(2 + repeat)))
+        times.append(time.perf_counter() - start)
+    if rollout._cache_size() != 1:
+        raise RuntimeError("the rollout was compiled more than once; timings are not clean")
+    return {"steps_per_s": num_envs * steps / min(times), "seconds": min(times),
+            "compile_and_first_run_s": compile_s, "env_build_s": build_s,
+            "unstable_episodes": int(state.info["unstable_count"].sum()),
+            "finite": bool(jnp.isfinite(reward_sum))}
+
+
+def _emit(log: pathlib.Path, record: dict) -> None:
+    line = json.dumps(record)
+    print(line, flush=True)
+    with log.open("a") as handle:
+        handle.write(line + "\n")
+
+
+def _parse_list(text: str, valid: tuple[str, ...], flag: str, parser) -> list[str]:
+    items = [item for item in text.split(",") if item]
+    bad = [item for item in items if item not in valid]
+    if bad or not items:
+        parser.error(f"{flag} takes a comma-separated subset of {valid}, got {text!r}")
+    return items
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, type=pathlib.Path)
+    parser.add_argument("--tasks", default=",".join(TASKS))
+    parser.add_argument("--envs", default="1024")
+    parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args(argv)
+    tasks = _parse_list(args.tasks, TASKS, "--tasks", parser)
+    variants = _parse_list(args.variants, VARIANTS, "--variants", parser)
+    try:
+        env_counts = [int(n) for n in args.envs.split(",")]
+    except ValueError:
+        parser.error(f"--envs takes comma-separated positive ints, got {args.envs!r}")
+    if args.steps < 1 or args.repeats < 1 or min(env_counts) < 1:
+        parser.error("--steps, --repeats and every --envs value must be positive")
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = args.out / "arm_env.jsonl"
+    command = "python -m benchmarks.arm_env " + shlex.join(sys.argv[1:] if argv is None
+                                                            else argv)
+    card = jax.devices()[0].device_kind
+    for task in tasks:
+        for num_envs in env_counts:
+            for variant in variants:
+                result = measure(task, variant, num_envs, args.steps, args.repeats)
+                _emit(log, {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+                            "card": card, "env": task, "num_envs": num_envs,
+                            "cameras": variant == "cameras", **result,
+                            "scan_steps": args.steps, "physics_steps_per_env_step": 20,
+                            "command": command})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
