@@ -131,6 +131,8 @@ def test_exported_assets_give_the_same_model(tmp_path, monkeypatch):
             "hand/shared_touch_sensors_92.xml"} <= names
     assert not any(n.startswith("stls/hand") for n in names)  # hand meshes are never read
     assert sum(p.stat().st_size for p in copied) < 5e6
+    # a host without the wheel: only the exported folder
+    monkeypatch.setattr(importlib.metadata, "distribution", _missing_distribution)
     monkeypatch.setenv(assets.ENV_VAR, str(tmp_path / "exported"))
     exported = shadow_hand.build_spec(BlindPen.scene_file, 20, BlindPen.Config(), BlindPen.camera)
     assert exported.to_xml() == wheel.to_xml()
@@ -139,12 +141,13 @@ def test_exported_assets_give_the_same_model(tmp_path, monkeypatch):
         assets.path("hand/shared.xml")
 
 
-def test_missing_wheel_says_how_to_get_the_assets(monkeypatch):
-    def missing(name):
-        raise importlib.metadata.PackageNotFoundError(name)
+def _missing_distribution(name):
+    raise importlib.metadata.PackageNotFoundError(name)
 
+
+def test_missing_wheel_says_how_to_get_the_assets(monkeypatch):
     monkeypatch.delenv(assets.ENV_VAR, raising=False)
-    monkeypatch.setattr(importlib.metadata, "distribution", missing)
+    monkeypatch.setattr(importlib.metadata, "distribution", _missing_distribution)
     with pytest.raises(FileNotFoundError, match="python -m envs_mjx.assets export DIR"):
         assets.path("hand/shared.xml")
 

@@ -1,0 +1,134 @@
+"""Env steps per second of the MJX Shadow Hand (``blind_cube``) under random actions.
+
+    python -m benchmarks.hand_env --out DIR [--envs 256,1024,4096] [--touch 92,20,none]
+        [--steps 50] [--repeats 2]
+
+For every (touch variant, env count) it builds ``blind_cube`` through the training wrappers
+(episode statistics, delayed auto-reset, vmap), jits one ``lax.scan`` of STEPS env steps with
+uniform random actions drawn inside the scan, runs it once to compile and warm up, then times
+REPEATS further runs (``block_until_ready``) and reports the fastest. One env step is 20 physics
+steps (25 Hz control). Each result is one JSON line, printed and appended to
+DIR/hand_env.jsonl as soon as it is measured.
+
+Touch variants: ``92`` (the default, native TOUCH sensors), ``20`` (coarse regions) and
+``none``: the 92-sensor env with its touch evaluation skipped (readings forced to zero), the
+baseline for tasks.md §5.4's rule "switch to 20 regions if the 92 sensors add more than 25% to
+the step time". After all measurements a ``touch_overhead`` line per env count gives
+steps_per_s(none) / steps_per_s(variant) - 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import json
+import pathlib
+import shlex
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import notes to stdout
+    from envs_mjx.core import wrap_for_training
+    from envs_mjx.tasks.blind_cube import BlindCube
+
+TOUCH_VARIANTS = ("92", "20", "none")
+
+
+def _make_env(touch: str) -> BlindCube:
+    env = BlindCube(BlindCube.Config(touch_regions=20 if touch == "20" else 92))
+    if touch == "none":  # same model and physics, touch evaluation skipped
+        width = env.obs_spec.privileged["touch"].shape[0]
+        env.touch = lambda data: jnp.zeros((width,), jnp.float32)
+    return env
+
+
+def _rollout_fn(env, steps: int):
+    def body(carry, key):
+        state, reward_sum = carry
+        state = env.step(state, env.action_spec.sample(key, env.batch_shape))
+        return (state, reward_sum + state.reward.sum()), None
+
+    def rollout(state, key):
+        (state, reward_sum), _ = jax.lax.scan(body, (state, jnp.zeros(())),
+                                              jax.random.split(key, steps))
+        return state, reward_sum
+
+    return jax.jit(rollout)
+
+
+def measure(touch: str, num_envs: int, steps: int, repeats: int) -> dict:
+    start = time.perf_counter()
+    env = wrap_for_training(_make_env(touch), num_envs=num_envs)
+    build_s = time.perf_counter() - start
+    # A jitted reset gives the state the exact dtypes the rollout returns (an eager one can
+    # leave weak types), so the timed calls reuse the warm-up's executable.
+    state = jax.block_until_ready(jax.jit(env.reset)(jax.random.key(0)))
+    rollout = _rollout_fn(env, steps)
+    start = time.perf_counter()
+    state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))  # compile + warm-up
+    compile_s = time.perf_counter() - start
+    times = []
+    for repeat in range(repeats):
+        start = time.perf_counter()
+        state, reward_sum = jax.block_until_ready(rollout(state, jax.random.key(2 + repeat)))
+        times.append(time.perf_counter() - start)
+    if rollout._cache_size() != 1:
+        raise RuntimeError("the rollout was compiled more than once; timings are not clean")
+    unstable = int(state.info["unstable_count"].sum())
+    return {"steps_per_s": num_envs * steps / min(times), "seconds": min(times),
+            "compile_and_first_run_s": compile_s, "env_build_s": build_s,
+            "unstable_episodes": unstable, "finite": bool(jnp.isfinite(reward_sum))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, type=pathlib.Path)
+    parser.add_argument("--envs", default="256,1024,4096")
+    parser.add_argument("--touch", default=",".join(TOUCH_VARIANTS))
+    parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args(argv)
+    env_counts = [int(n) for n in args.envs.split(",")]
+    touches = args.touch.split(",")
+    bad = [t for t in touches if t not in TOUCH_VARIANTS]
+    if bad or args.steps < 1 or args.repeats < 1 or min(env_counts) < 1:
+        parser.error(f"--touch takes a subset of {TOUCH_VARIANTS} (got {bad}); --steps, "
+                     f"--repeats and --envs must be positive")
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = args.out / "hand_env.jsonl"
+    command = "python -m benchmarks.hand_env " + shlex.join(sys.argv[1:] if argv is None
+                                                             else argv)
+    card = jax.devices()[0].device_kind
+    speeds = {}
+    for num_envs in env_counts:
+        for touch in touches:
+            result = measure(touch, num_envs, args.steps, args.repeats)
+            speeds[touch, num_envs] = result["steps_per_s"]
+            _emit(log, {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+                        "card": card, "env": "blind_cube", "num_envs": num_envs,
+                        "touch": touch, **result, "scan_steps": args.steps,
+                        "physics_steps_per_env_step": 20, "command": command})
+        if "none" in touches:
+            overhead = {t: speeds["none", num_envs] / speeds[t, num_envs] - 1
+                        for t in touches if t != "none"}
+            _emit(log, {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+                        "card": card, "env": "blind_cube", "num_envs": num_envs,
+                        "touch_overhead": overhead, "rule": "use touch_regions=20 if the 92 "
+                        "sensors' overhead exceeds 0.25", "command": command})
+    return 0
+
+
+def _emit(log: pathlib.Path, record: dict) -> None:
+    line = json.dumps(record)
+    print(line, flush=True)
+    with log.open("a") as file:
+        file.write(line + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
