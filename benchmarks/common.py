@@ -1,0 +1,110 @@
+"""Helpers shared by the benchmark scripts: which card ran, where results go, one record a line.
+
+Every benchmark appends its records, one JSON object a line, to
+``benchmarks/results/<YYYY-MM-DD>-<card>.jsonl`` (UTC date), so numbers from one day on one card
+sit together and numbers from different cards are never mixed up. A record names the exact
+command and commit that produced it (``command_line``, ``git_sha``).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import pathlib
+import re
+import shlex
+import subprocess
+import sys
+
+import jax
+
+# Card families worth a short name; the first match in device_kind wins.
+_KNOWN_CARDS = ("h200", "h100", "a100", "a10g", "l40s", "l4", "v100", "t4", "rtx4090")
+
+
+def card_name() -> str:
+    """Short lowercase slug of the first device: "h100", "h200", "cpu", "tpu_v4", ...
+
+    "NVIDIA H100 80GB HBM3" -> "h100". An unknown kind becomes its lowercase words joined by "_".
+    """
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        return "cpu"
+    return card_slug(device.device_kind) or device.platform
+
+
+def card_slug(device_kind: str) -> str:
+    """"NVIDIA H100 80GB HBM3" -> "h100"; an unknown kind -> its words joined by "_"."""
+    kind = device_kind.lower()
+    for card in _KNOWN_CARDS:
+        if re.search(rf"\b{card}\b", kind):
+            return card
+    return "_".join(re.findall(r"[a-z0-9]+", kind.replace("nvidia", "")))
+
+
+def utc_date() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
+
+
+def results_path(root="benchmarks/results") -> pathlib.Path:
+    """``<root>/<YYYY-MM-DD>-<card>.jsonl`` with today's UTC date and this process's card."""
+    return pathlib.Path(root) / f"{utc_date()}-{card_name()}.jsonl"
+
+
+def git_sha() -> str:
+    """Short sha of HEAD of the checkout this file lives in, "unknown" outside a git checkout."""
+    try:
+        result = subprocess.run(["git", "rev-parse", "--short", "HEAD"],
+                                cwd=pathlib.Path(__file__).resolve().parent,
+                                capture_output=True, text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return result.stdout.strip() or "unknown"
+
+
+def command_line() -> str:
+    """The command that reproduces this run: "python -m benchmarks.<name> <args>"."""
+    main_spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if main_spec is not None and main_spec.name.startswith("benchmarks."):
+        module = main_spec.name  # run as ``python -m benchmarks.x``
+    else:
+        stem = pathlib.Path(sys.argv[0]).stem if sys.argv and sys.argv[0] else "unknown"
+        module = f"benchmarks.{stem}"
+    return shlex.join(["python", "-m", module, *sys.argv[1:]])
+
+
+def peak_memory_gb() -> float | None:
+    """Peak bytes the first device has held (GB, 1e9 bytes); None where the backend keeps none."""
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # some backends raise instead of returning None
+        return None
+    if not stats or "peak_bytes_in_use" not in stats:
+        return None
+    return stats["peak_bytes_in_use"] / 1e9
+
+
+def append_record(record: dict, path) -> None:
+    """Append ``record`` as one JSON line to ``path``, creating its folders."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as file:
+        file.write(json.dumps(record, sort_keys=False) + "\n")
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def markdown_table(records: list[dict], columns: list[str]) -> str:
+    """A GitHub markdown table of ``columns`` (missing values and None print as "-")."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "|".join("---" for _ in columns) + "|"]
+    for record in records:
+        lines.append("| " + " | ".join(_cell(record.get(name)) for name in columns) + " |")
+    return "\n".join(lines)
