@@ -340,7 +340,8 @@ class Agent:
         params[name], opt[name], grads_norms[name] = self._apply(name, params[name], grads,
                                                                  opt[name])
         metrics[f"loss/{name}"] = loss
-        metrics.update(_prefixed(mets, f"{name}/"))
+        metrics.update({k if k.startswith("loss/") else f"{name}/{k}": v
+                        for k, v in mets.items()})
         return (jax.tree.map(sg, traj), returns), retnorm
 
     def _critic_step(self, name, traj, returns, params, slow, opt, metrics, grads_norms,
@@ -389,7 +390,7 @@ class Agent:
                                                                 teacher_input))
             bc = bc_loss(self.actor, actor_params,
                          state_input(named_state(starts["post"]), TARGET_STATE), teacher)
-            mets["bc"] = bc
+            mets["loss/bc"] = bc
             loss = loss + method.bc_weight * bc
         return loss, (traj, returns, retnorm, mets)
 

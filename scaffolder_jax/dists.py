@@ -149,7 +149,7 @@ def onehot_sample(logits, noise) -> jax.Array:
     probs = jax.nn.softmax(logits.astype(f32), -1)
     index = jnp.argmax(sg(logits.astype(f32)) + gumbel_from_uniform(noise), -1)
     sample = jax.nn.one_hot(index, logits.shape[-1], dtype=f32)
-    return sample + probs - sg(probs)
+    return sample + (probs - sg(probs))
 
 
 def onehot_mode(logits) -> jax.Array:
