@@ -5,12 +5,16 @@ place only once every array is on disk (atomic rename on local filesystems), and
 finished checkpoints. A run killed with SIGKILL mid-save therefore leaves at worst an unfinished
 temporary directory that is never offered for restore; the previous checkpoints stay intact.
 We keep the newest ``keep`` (default 2) and save synchronously, so a save returned means the
-checkpoint is complete (the run state is donated to the next chunk right after a save).
+checkpoint is complete (the run state is donated to the next chunk right after a save). A kill
+while orbax deletes an old checkpoint can leave a half-deleted old step; opening the directory
+again prunes it, and ``restore_latest`` falls back to an older checkpoint if the newest does not
+load.
 """
 
 from __future__ import annotations
 
 import pathlib
+import shutil
 
 import jax
 import orbax.checkpoint as ocp
@@ -39,6 +43,19 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                                enable_async_checkpointing=False)
         self._manager = ocp.CheckpointManager(self.directory, options=options)
+        self.keep = keep
+        self._prune()
+
+    def _prune(self) -> None:
+        """Delete all but the newest ``keep`` checkpoints. Orbax removes old checkpoints after a
+        new one is finished; a kill during that removal leaves a half-deleted old step that
+        still looks finished, so it is cleaned up here (it is never one of the newest)."""
+        for step in self.all_steps()[:-self.keep]:
+            try:
+                self._manager.delete(step)
+            except Exception:  # noqa: BLE001 - a half-deleted step may confuse orbax itself
+                shutil.rmtree(self.directory / str(step), ignore_errors=True)
+        self._manager.reload()
 
     def latest_step(self) -> int | None:
         self._manager.reload()
@@ -51,6 +68,19 @@ class Checkpointer:
     def save(self, step: int, state) -> None:
         self._manager.save(int(step), args=ocp.args.StandardSave(state), force=True)
         self._manager.wait_until_finished()
+
+    def restore_latest(self, abstract_state, log=print):
+        """The newest checkpoint that loads, falling back to older ones (reported via
+        ``log``) if the newest cannot be read; raises if none loads."""
+        errors = []
+        for step in reversed(self.all_steps()):
+            try:
+                return step, self.restore(abstract_state, step)
+            except Exception as error:  # noqa: BLE001 - any read failure: try an older one
+                errors.append(f"step {step}: {type(error).__name__}: {error}")
+                log(f"warning: checkpoint at step {step} failed to load ({error}); trying an "
+                    f"older one")
+        raise FileNotFoundError(f"no loadable checkpoint in {self.directory}: {errors}")
 
     def restore(self, abstract_state, step: int | None = None):
         """The checkpoint at ``step`` (default: the newest), shaped like ``abstract_state``

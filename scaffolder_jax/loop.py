@@ -24,6 +24,15 @@ many env steps. Presets without pi+ collect with pi- only.
 
 The host loop (``train``) only starts the run, logs, evaluates, checkpoints and prints progress
 between chunks; no host sync happens inside a chunk.
+
+Timing chunks without the CLI (benchmarks)::
+
+    setup = make_setup(task, agent, run_config, batch_size, batch_length)
+    # or: experiments.run.build(experiments.run.parse_args(["--env=blind_nav", ...]))
+    state = make_prefill(setup)(init_run_state(setup))
+    chunk = make_train_chunk(setup)
+    state, outputs = chunk(state, full_chunk(setup))   # compile + first chunk
+    # each further call: schedule.chunk_env_steps env steps, schedule.chunk_updates updates
 """
 
 from __future__ import annotations
@@ -191,14 +200,16 @@ def _jitted_init(setup: Setup):
     return jax.jit(jax.vmap(functools.partial(_init_one, setup)))
 
 
-def init_run_state(setup: Setup, seeds=None) -> RunState:
+def init_run_state(setup: Setup, seeds=None, sharding=None) -> RunState:
     """A fresh ``RunState`` with a leading seed axis (default: ``setup.run.seeds``).
 
-    Its arrays are committed to the first device, exactly like a state restored from a
-    checkpoint, so fresh and restored states hit the same compiled chunk."""
+    Its arrays are committed to ``sharding`` (default: the first device), exactly like a state
+    restored from a checkpoint, so fresh and restored states hit the same compiled chunk. A
+    ``NamedSharding`` over a mesh axis for the seeds spreads seeds over devices."""
     keys = seed_keys(setup.run.seeds if seeds is None else seeds)
     state = _jitted_init(setup)(keys)
-    return jax.device_put(state, jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+    sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.device_put(state, sharding)
 
 
 def abstract_run_state(setup: Setup, seeds=None):
@@ -372,9 +383,10 @@ def _eval_rollout(setup: Setup, agent_state, key: jax.Array, env_step: jax.Array
         key, act_key = jax.random.split(key)
         agent_carry, action = agent.act(agent_state, agent_carry, env_state.obs,
                                         env_state.is_first, act_key, policy, env_step)
+        env_state = env.step(env_state, action)
+        # Env 0's frames after each step, shown until (and including) its first last frame.
         frame = jax.tree.map(lambda x: x[0], env_state) if record else None
         visible = ~finished[0]
-        env_state = env.step(env_state, action)
         ended = env_state.info["episode_done"] & ~finished
         last = env_state.info["last_episode"]
         result = {k: jnp.where(ended, jnp.asarray(last[k], jnp.float32), v)
@@ -546,10 +558,12 @@ def chunk_records(outputs: dict, counters: dict) -> list[dict]:
     return records
 
 
-def check_nonfinite(counters: dict, run: RunConfig, logger) -> None:
-    """Report non-finite updates; stop with an error after too many in a row."""
+def check_nonfinite(counters: dict, run: RunConfig, logger, previous_total=None) -> None:
+    """Report new non-finite updates (since ``previous_total`` per seed); stop with an error
+    after ``run.max_nonfinite_streak`` in a row (0: never stop)."""
     total = counters["nonfinite"]
-    if total.any():
+    previous = np.zeros_like(total) if previous_total is None else np.asarray(previous_total)
+    if np.any(total > previous):
         logger.print(f"warning: non-finite updates so far per seed: {total.tolist()} (the agent "
                      f"kept its previous parameters for those updates)")
     streak = counters["nonfinite_max_streak"]
@@ -585,12 +599,12 @@ def run_evaluation(setup: Setup, compiled: Compiled, state: RunState, logger) ->
 
 
 def _restore_or_init(setup: Setup, checkpointer, abstract_state, logger) -> RunState:
-    latest = checkpointer.latest_step()
-    if latest is None:
+    if checkpointer.latest_step() is None:
         return init_run_state(setup)
-    logger.print(f"resuming from the checkpoint at env step {latest:,}")
-    logger.truncate_after(latest)
-    return checkpointer.restore(abstract_state, latest)
+    step, state = checkpointer.restore_latest(abstract_state, logger.print)
+    logger.print(f"resumed from the checkpoint at env step {step:,}")
+    logger.truncate_after(step)
+    return state
 
 
 def _prepare(setup: Setup, checkpointer, logger) -> tuple[Compiled, RunState]:
@@ -616,6 +630,7 @@ def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: i
                  logger) -> tuple[RunState, dict]:
     """One chunk of ``num_iters`` iterations, then its metrics and a progress line."""
     schedule = setup.schedule
+    before = host_counters(state)["nonfinite"]
     start = time.perf_counter()
     state, outputs = compiled.chunk(state, np.int32(num_iters))
     counters = host_counters(state)  # waits for the chunk
@@ -627,7 +642,7 @@ def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: i
     logger.write_metrics(step, [{**r, **rates} for r in chunk_records(outputs, counters)])
     logger.print(progress_line(step, setup.run.steps, int(counters["updates"][0]), env_rate,
                                update_rate, {"nonfinite": int(counters["nonfinite"].sum())}))
-    check_nonfinite(counters, setup.run, logger)
+    check_nonfinite(counters, setup.run, logger, before)
     return state, counters
 
 

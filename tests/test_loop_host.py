@@ -161,8 +161,10 @@ def test_nonfinite_updates_are_counted_and_stop_the_run(forced_explore_nan):
         loop.check_nonfinite(counters, setup.run, Quiet())
     never = dataclasses.replace(setup.run, max_nonfinite_streak=0)
     quiet = Quiet()
-    loop.check_nonfinite(counters, never, quiet)
-    assert "non-finite updates so far" in quiet.last
+    loop.check_nonfinite(counters, never, quiet, previous_total=counters["nonfinite"])
+    assert not hasattr(quiet, "last")  # nothing new: nothing reported
+    loop.check_nonfinite(counters, never, quiet, previous_total=[0, 0])
+    assert "non-finite updates so far per seed: [9, 9]" in quiet.last
 
 
 def test_memory_check_names_the_bytes_needed():
@@ -214,3 +216,21 @@ def test_sigkill_never_leaves_a_checkpoint_that_fails_to_load(tmp_path):
         tree = checkpointer.restore(abstract, step)
         assert int(tree["step"]) == step and np.all(np.asarray(tree["big"]) == step)
     json.dumps(steps)
+
+
+def test_checkpointer_prunes_old_steps_and_falls_back_when_the_newest_is_broken(tmp_path):
+    tree = {"x": np.arange(4, dtype=np.float32)}
+    abstract = {"x": jax.ShapeDtypeStruct((4,), np.float32)}
+    writer = Checkpointer(tmp_path, keep=3)
+    for step in (1, 2, 3):
+        writer.save(step, {"x": tree["x"] + step})
+    writer.close()
+    checkpointer = Checkpointer(tmp_path, keep=2)   # as after a kill during deletion of step 1
+    assert checkpointer.all_steps() == [2, 3]
+    for path in (tmp_path / "3").rglob("*"):
+        if path.is_file() and "manifest" in path.name:
+            path.write_bytes(b"garbage")
+    messages = []
+    step, restored = checkpointer.restore_latest(abstract, messages.append)
+    assert step == 2 and np.array_equal(restored["x"], tree["x"] + 2)
+    assert "step 3 failed to load" in messages[0]
