@@ -1,0 +1,156 @@
+"""Throughput of the fused training chunk: env steps/s, updates/s, compile time, memory, TFLOP/s.
+
+    python -m benchmarks.throughput --env=blind_cube --method=scaffolder --size=large \
+        --train_ratio=16 --seeds=1 --num_envs=4 [--chunks=3] [--configs=...] [--run.x=... ...]
+
+What is measured, per configuration:
+- ``compile_s``: wall time from nothing to the end of the first chunk (initialisation, prefill,
+  compilation of prefill and chunk, and the first chunk itself): the user's time to first step.
+- ``env_steps_per_s`` / ``updates_per_s``: over ``--chunks`` further chunks after that, each
+  ending in ``block_until_ready``; aggregates over all seeds (per seed: divide by ``seeds``).
+- ``peak_mem_gb``: the device allocator's peak (``memory_stats``), where the backend has one.
+- ``tflops``: achieved matmul TFLOP/s. The FLOPs of one training iteration (K batched env steps
+  and U updates, for all seeds) are counted analytically from the chunk's jaxpr by
+  ``benchmarks.flops``: 2·M·N·K per matrix product and 2·outputs·kernel per convolution,
+  forward and backward, with scan bodies multiplied by their lengths; elementwise work is not
+  counted. ``update_gflop`` is the same count for one ``Agent.update`` alone.
+
+One JSON record per configuration goes to ``benchmarks/results/<date>-<card>.jsonl``; a markdown
+table of this invocation's records is printed at the end. Several configurations can be given
+at once with comma lists (``--method=scaffolder,dreamerv3 --seeds=1,8``) so that they are
+measured in the same process on the same card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+
+import jax
+import numpy as np
+
+from benchmarks import common
+from benchmarks.flops import count_flops
+
+COLUMNS = ["env", "method", "size", "train_ratio", "seeds", "num_envs", "env_steps_per_s",
+           "updates_per_s", "compile_s", "peak_mem_gb", "tflops", "update_gflop"]
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.throughput",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--method", default="scaffolder", help="comma list")
+    parser.add_argument("--size", default=None, help="comma list (default: the task's)")
+    parser.add_argument("--train_ratio", default=None, help="comma list (default: the task's)")
+    parser.add_argument("--seeds", default="1", help="comma list of seed counts")
+    parser.add_argument("--num_envs", default=None, help="comma list (default: the task's)")
+    parser.add_argument("--chunks", type=int, default=3, help="timed chunks after the first")
+    parser.add_argument("--chunk_steps", type=int, default=None,
+                        help="env steps per chunk (default: the run config's)")
+    parser.add_argument("--configs", default="")
+    parser.add_argument("--out", default="benchmarks/results")
+    args, extra = parser.parse_known_args(argv)
+    bad = [e for e in extra if not e.startswith("--") or "=" not in e]
+    if bad:
+        parser.error(f"unrecognised arguments {bad}; extra options must be --dotted.key=value")
+    return args, extra
+
+
+def _split(text):
+    return [None] if text is None else [t.strip() for t in str(text).split(",") if t.strip()]
+
+
+def experiment_argv(args, method, size, ratio, seeds, num_envs, extra) -> list[str]:
+    argv = [f"--env={args.env}", f"--method={method}", f"--seeds={seeds}",
+            "--run.video=false", "--run.eval_initial=false"]
+    if size:
+        argv.append(f"--size={size}")
+    if ratio:
+        argv.append(f"--run.train_ratio={ratio}")
+    if num_envs:
+        argv.append(f"--run.num_envs={num_envs}")
+    if args.chunk_steps:
+        argv.append(f"--run.chunk_steps={args.chunk_steps}")
+    if args.configs:
+        argv.append(f"--configs={args.configs}")
+    return argv + list(extra)
+
+
+def _block(tree):
+    jax.block_until_ready(tree)
+    return tree
+
+
+def update_flops(setup, state) -> float:
+    """FLOPs of one ``Agent.update`` of one seed on a replay batch of the run's shape."""
+    from scaffolder_jax import replay as replay_lib
+
+    one = jax.tree.map(lambda x: x[0], state)
+    batch = jax.eval_shape(lambda r, k: replay_lib.sample(r, k, setup.schedule.batch_size,
+                                                          setup.schedule.batch_length),
+                           one.replay, one.rng)
+    return count_flops(lambda s, b, k: setup.agent.update(s, b, k, 0), one.agent, batch, one.rng)
+
+
+def measure(setup, num_chunks: int) -> dict:
+    from scaffolder_jax import loop
+
+    start = time.perf_counter()
+    state = loop.init_run_state(setup)
+    state = _block(loop.make_prefill(setup)(state))
+    chunk = loop.make_train_chunk(setup)
+    full = loop.full_chunk(setup)
+    state, _ = _block(chunk(state, full))
+    compile_s = time.perf_counter() - start
+
+    seeds = len(setup.run.seeds)
+    iteration_flops = count_flops(chunk, state, np.int32(1))
+    one_update = update_flops(setup, state)
+    timed = time.perf_counter()
+    for _ in range(num_chunks):
+        state, outputs = chunk(state, full)
+    _block((state, outputs))
+    seconds = time.perf_counter() - timed
+    schedule = setup.schedule
+    env_steps = schedule.chunk_env_steps * seeds * num_chunks
+    updates = schedule.chunk_updates * seeds * num_chunks
+    flops = iteration_flops * schedule.iters_per_chunk * num_chunks
+    return {"env_steps_per_s": env_steps / seconds, "updates_per_s": updates / seconds,
+            "compile_s": compile_s, "peak_mem_gb": common.peak_memory_gb(),
+            "tflops": flops / seconds / 1e12, "update_gflop": one_update / 1e9,
+            "chunk_env_steps": schedule.chunk_env_steps, "chunk_updates": schedule.chunk_updates,
+            "timed_s": seconds}
+
+
+def main(argv=None) -> int:
+    from experiments import run as run_cli
+
+    argv = sys.argv[1:] if argv is None else argv
+    args, extra = parse(argv)
+    records = []
+    grid = itertools.product(_split(args.method), _split(args.size), _split(args.train_ratio),
+                             _split(args.seeds), _split(args.num_envs))
+    for method, size, ratio, seeds, num_envs in grid:
+        experiment = run_cli.parse_args(
+            experiment_argv(args, method, size, ratio, seeds, num_envs, extra))
+        setup = run_cli.build(experiment)
+        result = measure(setup, args.chunks)
+        record = {
+            "date": time.strftime("%Y-%m-%d", time.gmtime()), "card": common.card_name(),
+            "env": args.env, "method": method, "size": experiment.size,
+            "train_ratio": float(setup.run.train_ratio), "seeds": len(setup.run.seeds),
+            "num_envs": setup.run.num_envs, **result,
+            "command": common.command_line(), "git_sha": common.git_sha(),
+            "bench": "throughput", "configs": args.configs, "overrides": list(extra)}
+        common.append_record(record, common.results_path(args.out))
+        records.append(record)
+        print(common.markdown_table([record], COLUMNS), flush=True)
+    print(common.markdown_table(records, COLUMNS))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
