@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 
 with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import notes to stdout
+    from mujoco import mjx  # noqa: F401  (imported here so its notes go to stderr)
+
     from envs_mjx import make
     from envs_mjx.core import wrap_for_training
 

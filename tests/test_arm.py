@@ -218,6 +218,16 @@ def test_rollout_matches_c_mujoco(scripted):
     for t, action in enumerate(records["action"][0]):
         c_control_step(model, ids, data, action, env.workspace_high)
         errors.append(np.abs(data.qpos - records["qpos"][0, t]))
+        if t == HOVER_END + 2:   # descending fast, fingers still opening: robot_state by C
+            velocity = np.zeros(6)
+            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_SITE, ids.grip_site,
+                                     velocity, 0)
+            expected = np.concatenate([data.site_xpos[ids.grip_site], velocity[3:] * 0.04,
+                                       data.qpos[list(ids.finger_qpos)],
+                                       data.qvel[list(ids.finger_dof)] * 0.04])
+            np.testing.assert_allclose(records["target"]["robot_state"][0, t], expected,
+                                       atol=5e-5)
+            assert np.abs(expected[3:6]).max() > 1e-3   # the grip really moves (> 2.5 cm/s)
     errors = np.array(errors).max(axis=1)
     assert errors[:HOVER_END + 4].max() < 5e-5, errors   # free motion: float32 round-off
     assert errors.max() < 2e-3, errors                     # through grasp and lift

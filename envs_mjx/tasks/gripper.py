@@ -277,8 +277,7 @@ def _gripper_xml(g: GripperDims, wrist_camera_height: float) -> str:
       <inertial pos="{_fmt(g.palm_com)}" quat="{_fmt(g.palm_inertia_quat)}"
                 mass="{g.palm_mass}" diaginertia="{_fmt(g.palm_inertia)}"/>
       <geom name="palm" type="box" pos="{_fmt(g.palm_center)}" size="{_fmt(g.palm_half)}"
-            material="palm" contype="0" conaffinity="0"
-            mass="0"/>
+            material="palm" contype="0" conaffinity="0"/>
       <site name="grip" pos="{_fmt(g.grip_site)}" size="0.005"/>
       <camera name="{WRIST_CAMERA}" pos="{wrist_camera_x:.6g} 0 0" xyaxes="0 -1 0 0 0 1"
               fovy="{WRIST_FOVY}"/>{''.join(fingers)}
@@ -355,7 +354,7 @@ def scene_xml(pick_place: bool, wrist_camera_height: float = WRIST_CAMERA_HEIGHT
     <body name="mocap" mocap="true" pos="{_fmt(_gripper_start_pos(g))}"
           quat="{_fmt(GRIPPER_QUAT)}"/>{_gripper_xml(g, wrist_camera_height)}
     <body name="cube" pos="{CUBE_START_XY[0]} {CUBE_START_XY[1]} {TABLE_TOP + CUBE_HALF}">
-      <freejoint name="cube"/>
+      <joint name="cube" type="free" damping="0.01"/>
       <geom name="cube" type="box" size="{_fmt([CUBE_HALF] * 3)}" mass="{CUBE_MASS}"
             material="cube" {solid}/>
     </body>
@@ -405,7 +404,7 @@ class SceneIds:
 
     grip_site: int
     gripper_body: int
-    gripper_dof: int          # first of the free joint's 6 dofs
+    gripper_root: int         # the gripper's root body (its subtree holds the fingers)
     cube_body: int
     cube_qpos: int
     finger_qpos: tuple[int, int]
@@ -426,7 +425,7 @@ def scene_ids(model: mujoco.MjModel) -> SceneIds:
     return SceneIds(
         grip_site=model.site("grip").id,
         gripper_body=model.body("gripper").id,
-        gripper_dof=int(model.jnt_dofadr[joint("gripper")]),
+        gripper_root=int(model.body_rootid[model.body("gripper").id]),
         cube_body=model.body("cube").id,
         cube_qpos=int(model.jnt_qposadr[joint("cube")]),
         finger_qpos=tuple(int(model.jnt_qposadr[joint(f"finger_{s}")]) for s in "rl"),
@@ -466,9 +465,9 @@ def initial_data(scene: Scene, cube_xy: jax.Array, bin_dy: jax.Array) -> mjx.Dat
 
     Only the cube and the bin differ from the template, and both only translate, so their
     world poses are shifted instead of running ``mjx.forward``: every field the observation and
-    the renderer read is then exact (tests compare it with C ``mj_forward``), and reset, which
-    the auto-reset wrapper runs on every step under ``vmap``, costs almost nothing and compiles
-    fast. ``mjx.step`` recomputes everything else from qpos at the next substep."""
+    the renderer read is then exact (tests compare it with C ``mj_forward``), and reset (run for
+    the whole batch whenever one env finishes) costs only its camera images and compiles fast.
+    ``mjx.step`` recomputes everything else from qpos at the next substep."""
     ids = scene.ids
     cube_offset = jnp.append(cube_xy - jnp.asarray(CUBE_START_XY), 0.0)
     data = scene.template
@@ -508,13 +507,13 @@ def cube_position(scene: Scene, data: mjx.Data) -> jax.Array:
 
 
 def grip_velocity(scene: Scene, data: mjx.Data) -> jax.Array:
-    """World-frame linear velocity of the grip site (what mj_objectVelocity returns): the free
-    joint's linear velocity (world frame) plus omega x r, with omega given in the body frame."""
+    """World-frame linear velocity of the grip site, computed like C ``mj_objectVelocity`` (which
+    Fetch's observation uses): the gripper's spatial velocity ``cvel`` (angular, linear; taken at
+    the centre of mass of its subtree) moved to the site. Like ``site_xpos`` it comes from the
+    last substep's kinematics pass."""
     ids = scene.ids
-    dof = ids.gripper_dof
-    linear = data.qvel[dof:dof + 3]
-    omega = data.xmat[ids.gripper_body] @ data.qvel[dof + 3:dof + 6]
-    offset = data.site_xpos[ids.grip_site] - data.xpos[ids.gripper_body]
+    omega, linear = data.cvel[ids.gripper_body, :3], data.cvel[ids.gripper_body, 3:]
+    offset = data.site_xpos[ids.grip_site] - data.subtree_com[ids.gripper_root]
     return linear + jnp.cross(omega, offset)
 
 
