@@ -22,12 +22,15 @@ from envs_mjx.tasks.blind_cube import BlindCube
 from envs_mjx.tasks.blind_pen import BlindPen
 
 BANK = 16  # a small reset bank: settling 16 starts in C MuJoCo takes well under a second
-PARITY_STEPS = 20
-# MJX runs in float32 with capped contacts, C MuJoCo in float64: after 20 control steps
-# (400 physics steps, contact-rich) the two drift apart by a few mrad / mm.
+PARITY_STEPS, LONG_STEPS = 20, 100
+# MJX runs in float32 with capped contacts and 10 solver iterations, C MuJoCo in float64: over
+# 20 control steps (400 physics steps, the cube resting on the palm under small random targets)
+# the two drift apart by a few mrad / mm; over 100 steps against the original 20 iterations the
+# cube's orientation drifts by up to ~0.04 (seed 0).
 TOL_ROBOT = 0.03  # rad, any of the 24 hand joints
 TOL_OBJECT_POS = 0.005  # m
 TOL_OBJECT_QUAT = 0.05  # any quaternion component
+TOL_LONG_QUAT = 0.1
 TOL_FIRST_STEP = 1e-3  # any qpos entry after the first control step
 
 
@@ -211,29 +214,44 @@ def _c_data(model, state):
 
 
 def test_physics_matches_c_mujoco(wrapped, first, cube):
+    """MJX against C MuJoCo on the same model for 20 control steps, and against C MuJoCo at the
+    original solver settings (20 iterations, 50 line-search steps) for a 100-step episode."""
     _, _, step = wrapped
     model = cube.mj_model
-    actions = np.random.default_rng(0).uniform(-0.3, 0.3, (PARITY_STEPS, 2, 20))
-    c_data = [_c_data(model, _env(first, i)) for i in range(2)]
-    for d in c_data:
+    original = shadow_hand.build_spec(BlindCube.scene_file, 92, BlindCube.Config(
+        solver_iterations=20, ls_iterations=50), BlindCube.camera).compile()
+    actions = np.random.default_rng(0).uniform(-0.3, 0.3, (LONG_STEPS, 2, 20))
+    same = [_c_data(model, _env(first, i)) for i in range(2)]
+    reference = [_c_data(original, _env(first, i)) for i in range(2)]
+    for d in same:
         mujoco.mj_forward(model, d)
         geoms = [(c.geom1, c.geom2) for c in d.contact[:d.ncon]]
         assert any(model.geom("object").id in g for g in geoms), "no hand-object contact"
-    state, errors, agree = first, [], []
-    for k in range(PARITY_STEPS):
+    state, errors, agree = first, {"same": [], "original": []}, []
+    for k in range(LONG_STEPS):
         state = step(state, jnp.asarray(actions[k], jnp.float32))
-        assert not np.any(state.is_last)
-        for i, d in enumerate(c_data):
-            d.ctrl[:] = np.asarray(cube.ctrl(jnp.asarray(actions[k, i], jnp.float32)))
-            mujoco.mj_step(model, d, nstep=shadow_hand.SUBSTEPS)
-            errors.append(np.abs(np.asarray(state.physics.qpos[i], np.float64) - d.qpos))
-            agree.append(np.asarray(state.obs["privileged"]["touch"][i]) == (d.sensordata > 0))
-    errors = np.array(errors)
-    assert errors[:2].max() < TOL_FIRST_STEP
-    assert errors[:, :24].max() < TOL_ROBOT
-    assert errors[:, 24:27].max() < TOL_OBJECT_POS
-    assert errors[:, 27:31].max() < TOL_OBJECT_QUAT
+        assert not np.any(state.terminated)
+        qpos = np.asarray(state.physics.qpos, np.float64)
+        for i in range(2):
+            ctrl = np.asarray(cube.ctrl(jnp.asarray(actions[k, i], jnp.float32)))
+            for name, (m, d) in (("same", (model, same[i])), ("original", (original,
+                                                                          reference[i]))):
+                d.ctrl[:] = ctrl
+                mujoco.mj_step(m, d, nstep=shadow_hand.SUBSTEPS)
+                errors[name].append(np.abs(qpos[i] - d.qpos))
+            if k < PARITY_STEPS:
+                agree.append(np.asarray(state.obs["privileged"]["touch"][i])
+                             == (same[i].sensordata > 0))
+    same_errors = np.array(errors["same"])[:2 * PARITY_STEPS]
+    assert same_errors[:2].max() < TOL_FIRST_STEP
+    assert same_errors[:, :24].max() < TOL_ROBOT
+    assert same_errors[:, 24:27].max() < TOL_OBJECT_POS
+    assert same_errors[:, 27:31].max() < TOL_OBJECT_QUAT
     assert np.mean(agree) > 0.95  # boolean touch, differing only at the edges of contact
+    long_errors = np.array(errors["original"])
+    assert long_errors[:, :24].max() < TOL_ROBOT
+    assert long_errors[:, 24:27].max() < TOL_OBJECT_POS
+    assert long_errors[:, 27:31].max() < TOL_LONG_QUAT
 
 
 def _pressed_fingertip(model):

@@ -67,7 +67,9 @@ CAMERA = "hand_camera"
 FOREARM_BOX_POS = (0.0000659, 0.00994, 0.15409)
 FOREARM_BOX_SIZE = (0.06759, 0.06758, 0.11405)
 
-# touch_regions=20: one box per region around these sites (names without "robot0:T_").
+# touch_regions=20: one box per region around these sites (names without "robot0:T_"), in the
+# order of the touch vector. The palm's 8 sites pair up into heel (the two proximal strips) and
+# three columns from the little-finger side to the index side.
 _DIGIT_SEGMENTS = [(digit, segment) for digit in ("ff", "mf", "rf", "lf", "th")
                    for segment in ("proximal", "middle", "tip")]
 TOUCH_REGIONS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -86,7 +88,7 @@ class HandConfig:
 
     touch_regions: int = 92  # 92 native sensors | 20 coarse regions (tasks.md §5.4)
     episode_length: int = 100
-    solver_iterations: int = 10
+    solver_iterations: int = 10  # tasks.md §5.4 decision (original: 20; tests compare the two)
     ls_iterations: int = 10
     max_contact_points: int = 40  # per condim group; 40 hand-object + 20 hand-hand slots
     reset_bank_size: int = 4096
