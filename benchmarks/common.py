@@ -19,7 +19,7 @@ import sys
 import jax
 
 # Card families worth a short name; the first match in device_kind wins.
-_KNOWN_CARDS = ("h200", "h100", "a100", "a10g", "l40s", "l4", "v100", "t4", "rtx4090")
+_KNOWN_CARDS = ("gh200", "h200", "h100", "a100", "a10g", "l40s", "l4", "v100", "t4", "rtx4090")
 
 
 def card_name() -> str:
@@ -62,15 +62,20 @@ def git_sha() -> str:
     return result.stdout.strip() or "unknown"
 
 
-def command_line() -> str:
-    """The command that reproduces this run: "python -m benchmarks.<name> <args>"."""
-    main_spec = getattr(sys.modules.get("__main__"), "__spec__", None)
-    if main_spec is not None and main_spec.name.startswith("benchmarks."):
-        module = main_spec.name  # run as ``python -m benchmarks.x``
-    else:
-        stem = pathlib.Path(sys.argv[0]).stem if sys.argv and sys.argv[0] else "unknown"
-        module = f"benchmarks.{stem}"
-    return shlex.join(["python", "-m", module, *sys.argv[1:]])
+def command_line(argv: list[str] | None = None, module: str | None = None) -> str:
+    """The command that reproduces this run: "python -m benchmarks.<name> <args>".
+
+    Defaults: the running ``python -m benchmarks.x`` module and ``sys.argv[1:]``; a script's
+    ``main(argv)`` called in-process (tests) passes its own ``argv`` and ``module``."""
+    if module is None:
+        main_spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+        if main_spec is not None and main_spec.name.startswith("benchmarks."):
+            module = main_spec.name  # run as ``python -m benchmarks.x``
+        else:
+            stem = pathlib.Path(sys.argv[0]).stem if sys.argv and sys.argv[0] else "unknown"
+            module = f"benchmarks.{stem}"
+    args = sys.argv[1:] if argv is None else list(argv)
+    return shlex.join(["python", "-m", module, *args])
 
 
 def peak_memory_gb() -> float | None:

@@ -1,0 +1,238 @@
+"""The latency floor of one update: the time of one RSSM ``obs_step`` and one ``img_step``.
+
+    python -m benchmarks.rssm_step [--sizes debug,xsmall,small,medium,large,xlarge]
+        [--methods scaffolder,dreamerv3] [--repeats 20] [--precision bfloat16] [--out DIR]
+
+One update is sequential in time however wide the card is: the world-model loss observes T steps
+(``rssm.observe``, a scan over the batch length), and every imagination rollout scans H steps.
+Everything else in an update is batched over B*T. So T * t(obs_step) + H * rollouts *
+t(img_step), each forward+backward, is a floor under the update time that no batching removes;
+the measured update (benchmarks.throughput, benchmarks.host_loop) can be read against it.
+
+For every model size (config.SIZES) the RSSM module the agent builds (same config, same compute
+dtype, bfloat16 by default) is timed on
+
+- ``obs_step`` (reset on is_first, GRU, prior and posterior) at the training batch B (16), as a
+  jitted ``lax.scan`` of T (64) steps, the length of the world model's observe scan;
+- ``img_step`` (GRU and prior sample) at B*T (1024) imagination starts, as a jitted
+  ``lax.scan`` of H (15) steps, the length of a rollout;
+
+each forward only (outputs of every step kept, as training keeps them) and forward+backward
+(gradient of the summed outputs with respect to the params and the per-step float inputs:
+actions, and embeddings for obs_step). Each scan is AOT-compiled, run once, then timed
+``--repeats`` times (``block_until_ready``); the median divided by the scan length is the step
+time. Actions come in as inputs, so the actor MLP between imagined steps is not part of the
+floor.
+
+Rollouts per update: 2 for presets with pi+ (scaffolder: pi+ in the scaffolded WM and NLI for
+pi-), else 1 (dreamerv3). NLI's two GRU steps per imagined step (scaffolded prior, target
+posterior) are independent and count once; the embed head and the target posterior that follow
+the scaffolded step are not included, so the floor stays a lower bound. Scaffolder's observe
+scans both world models jointly, also counted once.
+
+Records (one per size and method, ``"bench": "rssm_step"``) go to ``<out>/<date>-<card>.jsonl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks import common
+from scaffolder_jax import config as config_lib
+from scaffolder_jax import rssm as rssm_lib
+from scaffolder_jax.world_model import compute_dtype
+
+f32 = jnp.float32
+DEFAULT_ACTION_SIZE = 20   # the Shadow Hand's actuators (blind_cube, blind_pen)
+TABLE_COLUMNS = ["size", "method", "obs_step_us", "obs_step_fwdbwd_us", "img_step_us",
+                 "img_step_fwdbwd_us", "sequential_steps_per_update", "floor_update_ms",
+                 "floor_updates_per_s"]
+
+
+def imag_rollouts(method: config_lib.MethodConfig) -> int:
+    """Imagination rollouts per update: pi-'s (NLI or plain), plus pi+'s where pi+ trains."""
+    has_explore = method.arch == "dual" and method.full_policy_rollout_every > 0
+    return 1 + int(has_explore)
+
+
+def agent_config(size: str, method: str, precision: str | None) -> config_lib.AgentConfig:
+    config = config_lib.make_agent_config(method, size)
+    if precision is not None:
+        config = config_lib.apply_overrides(config, {"precision": precision})
+    return config
+
+
+def make_rssm(config: config_lib.AgentConfig) -> rssm_lib.RSSM:
+    """The RSSM exactly as world_model.WorldModel builds it."""
+    r = config.rssm
+    return rssm_lib.RSSM(r.deter, r.units, r.stoch, r.classes, r.unimix, r.action_clip,
+                         compute_dtype(config.precision))
+
+
+# --------------------------------------------------------------------------------------------
+# The timed scans
+# --------------------------------------------------------------------------------------------
+
+
+def step_inputs(rssm: rssm_lib.RSSM, key, steps: int, batch: int, action_size: int,
+                embed_size: int | None) -> tuple[dict, dict]:
+    """Per-step inputs (leading axis ``steps``): (differentiable floats, the rest)."""
+    keys = jax.random.split(key, 3)
+    floats = {"action": jax.random.uniform(keys[0], (steps, batch, action_size), f32, -1, 1)}
+    if embed_size is not None:
+        floats["embed"] = jax.random.normal(keys[1], (steps, batch, embed_size), f32)
+    rest = {"noise": jax.random.uniform(keys[2], (steps, batch, rssm.stoch, rssm.classes), f32,
+                                        jnp.finfo(f32).tiny, 1.0)}
+    if embed_size is not None:  # the replay forces is_first at the window's first step
+        rest["is_first"] = jnp.zeros((steps, batch), bool).at[0].set(True)
+    return floats, rest
+
+
+def obs_scan(rssm: rssm_lib.RSSM):
+    def run(params, start, floats, rest):
+        def step(state, x):
+            post, prior_logit = rssm_lib.obs_step(rssm, params, state, x["action"], x["embed"],
+                                                  x["is_first"], x["noise"])
+            return post, (post, prior_logit)
+
+        return jax.lax.scan(step, start, {**floats, **rest})
+
+    return run
+
+
+def img_scan(rssm: rssm_lib.RSSM):
+    def run(params, start, floats, rest):
+        def step(state, x):
+            state = rssm_lib.img_step(rssm, params, state, x["action"], x["noise"])
+            return state, state
+
+        return jax.lax.scan(step, start, {**floats, **rest})
+
+    return run
+
+
+def forward_backward(run):
+    """Gradient of the summed per-step outputs w.r.t. the params and the float inputs."""
+    def loss(params, start, floats, rest):
+        _, outputs = run(params, start, floats, rest)
+        return sum(jnp.sum(leaf.astype(f32)) for leaf in jax.tree.leaves(outputs))
+
+    return jax.grad(loss, argnums=(0, 2))
+
+
+def time_scan(fn, args: tuple, repeats: int) -> tuple[float, float]:
+    """(median seconds of one call after a warm-up, compile seconds)."""
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), compile_s
+
+
+def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: int,
+                 repeats: int) -> dict:
+    """Per-step microseconds of obs_step (batch B, T steps) and img_step (B*T, H steps)."""
+    rssm = make_rssm(config)
+    params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), action_size, embed_size)
+    batch, length, horizon = config.batch_size, config.batch_length, config.imag_horizon
+    cases = {"obs": (obs_scan(rssm), batch, length, embed_size),
+             "img": (img_scan(rssm), batch * length, horizon, None)}
+    result, compile_s = {}, 0.0
+    for name, (run, width, steps, embed) in cases.items():
+        floats, rest = step_inputs(rssm, jax.random.PRNGKey(1), steps, width, action_size, embed)
+        start = rssm_lib.initial_state(rssm, params, (width,))
+        args = (params, start, floats, rest)
+        for suffix, fn in (("us", run), ("fwdbwd_us", forward_backward(run))):
+            seconds, compiled_in = time_scan(fn, args, repeats)
+            result[f"{name}_step_{suffix}"] = seconds / steps * 1e6
+            compile_s += compiled_in
+    result.update(obs_batch=batch, obs_steps=length, img_batch=batch * length,
+                  img_steps=horizon, compile_s=compile_s)
+    return result
+
+
+def floor(config: config_lib.AgentConfig, times: dict) -> dict:
+    """Sequential RSSM steps per update and their summed forward+backward time."""
+    rollouts = imag_rollouts(config.method)
+    length, horizon = config.batch_length, config.imag_horizon
+    floor_us = (length * times["obs_step_fwdbwd_us"]
+                + horizon * rollouts * times["img_step_fwdbwd_us"])
+    return {"imag_rollouts": rollouts, "sequential_steps_per_update": length + horizon * rollouts,
+            "floor_update_ms": floor_us / 1e3, "floor_updates_per_s": 1e6 / floor_us}
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+
+def _choices(text: str, valid, what: str, parser) -> list[str]:
+    chosen = [item for item in text.replace(" ", ",").split(",") if item]
+    unknown = [item for item in chosen if item not in valid]
+    if unknown or not chosen:
+        parser.error(f"--{what}: unknown {unknown or 'empty list'}; valid: {', '.join(valid)}")
+    return chosen
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.rssm_step",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--sizes", default=",".join(config_lib.SIZES),
+                        help=f"comma list of {', '.join(config_lib.SIZES)}")
+    parser.add_argument("--methods", default="scaffolder,dreamerv3",
+                        help="presets whose floor to report (the RSSM timings are shared)")
+    parser.add_argument("--precision", choices=["bfloat16", "float32"],
+                        help="default: as configured (bfloat16)")
+    parser.add_argument("--action_size", type=int, default=DEFAULT_ACTION_SIZE)
+    parser.add_argument("--embed_size", type=int,
+                        help="default: the encoder MLP width (a vector-only task's embedding)")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--out", default="benchmarks/results", help="results folder")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = build_parser()
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    sizes = _choices(args.sizes, list(config_lib.SIZES), "sizes", parser)
+    methods = _choices(args.methods, list(config_lib.METHODS), "methods", parser)
+    if args.repeats < 1 or args.action_size < 1 or (args.embed_size or 1) < 1:
+        parser.error("--repeats, --action_size and --embed_size must be >= 1")
+    path, records = common.results_path(args.out), []
+    command = common.command_line(argv, "benchmarks.rssm_step")
+    for size in sizes:
+        config = agent_config(size, methods[0], args.precision)
+        embed_size = args.embed_size or config.encoder.mlp_units
+        times = measure_size(config, args.action_size, embed_size, args.repeats)
+        r = config.rssm
+        for method in methods:
+            method_config = agent_config(size, method, args.precision)
+            record = {"date": common.utc_date(), "card": common.card_name(),
+                      "bench": "rssm_step", "size": size, "method": method,
+                      "precision": config.precision, "deter": r.deter, "units": r.units,
+                      "stoch": r.stoch, "classes": r.classes, "action_size": args.action_size,
+                      "embed_size": embed_size, **times, **floor(method_config, times),
+                      "repeats": args.repeats, "peak_mem_gb": common.peak_memory_gb(),
+                      "command": command, "git_sha": common.git_sha()}
+            common.append_record(record, path)
+            records.append(record)
+        print(f"{size}: obs_step {times['obs_step_fwdbwd_us']:.1f} us, img_step "
+              f"{times['img_step_fwdbwd_us']:.1f} us (fwd+bwd)", file=sys.stderr, flush=True)
+    print(common.markdown_table(records, TABLE_COLUMNS))
+    print(f"records appended to {path}")
+    return records
+
+
+if __name__ == "__main__":
+    main()
