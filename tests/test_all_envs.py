@@ -2,6 +2,12 @@
 
 One jitted rollout (reset + lax.scan) per env, run three times (two keys, one of them twice).
 New tasks are covered as soon as they are added to the registry.
+
+MuJoCo tasks cost minutes to compile on a 2-core CPU, so they run a smaller profile
+(``PHYSICS_PROFILE``): a batch of 2 stepped by the jitted wrapped ``env.step`` from Python, the
+same compiled function (same config and batch) that their own test modules use, so the
+persistent compilation cache serves both. Their physics is checked in depth there (parity with
+C MuJoCo, contacts, touch, information structure).
 """
 
 import jax
@@ -13,28 +19,37 @@ from envs_mjx import list_envs, make
 from envs_mjx.core import wrap_for_training
 
 NUM_ENVS, NUM_STEPS = 8, 200
+# name -> (num_envs, num_steps, task overrides) for MuJoCo tasks; see the module docstring.
+_HAND = (2, 40, {"reset_bank_size": 16})
+PHYSICS_PROFILE = {
+    "blind_cube": _HAND, "blind_pen": _HAND,
+    "blind_pick": (2, 40, {}), "wrist_pick_place": (2, 40, {}), "occluded_pick_place": (2, 40, {}),
+}
 
 
 def _digest(obs) -> dict:
     """Per env, the sum of every observation key (enough to compare trajectories cheaply)."""
-    return jax.tree.map(lambda x: x.reshape(NUM_ENVS, -1).astype(jnp.float32).sum(-1), obs)
+    return jax.tree.map(lambda x: x.reshape(x.shape[0], -1).astype(jnp.float32).sum(-1), obs)
 
 
 def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
 
+def _record(state) -> dict:
+    return {"obs": _digest(state.obs), "reward": state.reward,
+            "is_first": state.is_first, "is_last": state.is_last,
+            "terminated": state.terminated, "step": state.info["step"],
+            "unstable": state.info["unstable"],
+            "finite": _all_finite((state.obs, state.reward, state.metrics,
+                                   state.info.get("sim_state", ())))}
+
+
 def _rollout_fn(env):
     def body(state, key):
         action = env.action_spec.sample(key, env.batch_shape)
         state = env.step(state, action)
-        record = {"obs": _digest(state.obs), "reward": state.reward,
-                  "is_first": state.is_first, "is_last": state.is_last,
-                  "terminated": state.terminated, "step": state.info["step"],
-                  "unstable": state.info["unstable"],
-                  "finite": _all_finite((state.obs, state.reward, state.metrics,
-                                         state.info.get("sim_state", ())))}
-        return state, record
+        return state, _record(state)
 
     def rollout(key):
         reset_key, action_key = jax.random.split(key)
@@ -45,10 +60,32 @@ def _rollout_fn(env):
     return jax.jit(rollout)
 
 
+def _stepwise_rollout_fn(env, num_steps):
+    """The same rollout from Python over the jitted wrapped step (shares its compilation)."""
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    sample = jax.jit(lambda key: env.action_spec.sample(key, env.batch_shape))
+
+    def rollout(key):
+        reset_key, action_key = jax.random.split(key)
+        state = first = reset(reset_key)
+        records = []
+        for action_key in jax.random.split(action_key, num_steps):
+            state = step(state, sample(action_key))
+            records.append(_record(state))
+        return first, state, jax.tree.map(lambda *xs: jnp.stack(xs), *records)
+
+    return rollout
+
+
 @pytest.fixture(scope="module", params=list_envs())
 def run(request):
-    env = wrap_for_training(make(request.param), num_envs=NUM_ENVS)
-    rollout = _rollout_fn(env)
+    if request.param in PHYSICS_PROFILE:
+        num_envs, num_steps, overrides = PHYSICS_PROFILE[request.param]
+        env = wrap_for_training(make(request.param, **overrides), num_envs=num_envs)
+        rollout = _stepwise_rollout_fn(env, num_steps)
+    else:
+        env = wrap_for_training(make(request.param), num_envs=NUM_ENVS)
+        rollout = _rollout_fn(env)
     results = [rollout(jax.random.key(seed)) for seed in (0, 0, 1)]
     return env, results
 
@@ -56,14 +93,15 @@ def run(request):
 def test_states_match_the_specs(run):
     env, results = run
     for state in results[0][:2]:   # after reset and after 200 steps
-        env.obs_spec.check(state.obs, (NUM_ENVS,))
-        assert state.reward.shape == (NUM_ENVS,) and state.reward.dtype == jnp.float32
+        batch = env.batch_shape
+        env.obs_spec.check(state.obs, batch)
+        assert state.reward.shape == batch and state.reward.dtype == jnp.float32
         for flag in (state.terminated, state.truncated, state.is_first):
-            assert flag.shape == (NUM_ENVS,) and flag.dtype == jnp.bool_
+            assert flag.shape == batch and flag.dtype == jnp.bool_
         for name, value in state.metrics.items():
-            assert value.shape == (NUM_ENVS,) and value.dtype == jnp.float32, name
+            assert value.shape == batch and value.dtype == jnp.float32, name
         sim_state = state.info["sim_state"]   # tasks.md §1: every env provides one
-        assert sim_state.ndim == 2 and sim_state.shape[0] == NUM_ENVS
+        assert sim_state.ndim == 2 and sim_state.shape[0] == batch[0]
         assert sim_state.dtype == jnp.float32
     assert env.obs_spec.target, "the target stream must have at least one key"
     assert env.episode_length >= 1
