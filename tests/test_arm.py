@@ -39,8 +39,9 @@ HOVER_END, CLOSE_END = 8, 20   # controller phases: open + hover until 8, close 
 # --------------------------------------------------------------------------------------------
 
 
-def _toward(target, grip, gain=1.0):
-    return jnp.clip(gain * (target - grip) / gripper.MOVE_SCALE, -1.0, 1.0)
+def _toward(target, grip):
+    """The action that moves the grip site to ``target`` in one step, where in reach."""
+    return jnp.clip((target - grip) / gripper.MOVE_SCALE, -1.0, 1.0)
 
 
 def scripted_action(t, grip, cube, goal, pick_place, use_cube):
