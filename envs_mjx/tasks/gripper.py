@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib.metadata
 import pathlib
 import xml.etree.ElementTree as ET
 from typing import Callable
@@ -41,7 +40,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx import render
+from envs_mjx import assets, render
 from envs_mjx.core import ActionSpec, Env, EnvState, ObsSpec, image, initial_state, next_state
 from envs_mjx.core import vector
 
@@ -152,11 +151,8 @@ class GripperDims:
 
 
 def _fetch_asset(relative: str) -> pathlib.Path:
-    dist = importlib.metadata.distribution("gymnasium-robotics")
-    path = pathlib.Path(dist.locate_file(f"gymnasium_robotics/envs/assets/{relative}"))
-    if not path.exists():
-        raise FileNotFoundError(f"gymnasium-robotics asset {relative!r} not found at {path}")
-    return path
+    # Through envs_mjx.assets, so that SCAFFOLDER_ASSETS (an exported copy) works too.
+    return assets.path(relative)
 
 
 def _floats(text: str) -> tuple[float, ...]:
