@@ -330,7 +330,7 @@ class Agent:
         flat, unravel = ravel_pytree(params)
         flat_grads, _ = ravel_pytree(grads)
         updates, opt_state = self._optimizer(name).update(flat_grads, opt_state, flat)
-        return unravel(flat + updates), opt_state, optax.global_norm(flat_grads)
+        return unravel(flat + updates), opt_state, optax.tree.norm(flat_grads)
 
     def _actor_step(self, name: str, loss_fn, params, opt, metrics, grads_norms):
         """One actor optimiser step (mutates params/opt/metrics); returns ((traj, returns),

@@ -102,10 +102,12 @@ def initial_state(rssm: RSSM, params, batch_shape: tuple) -> dict:
     return rssm.apply({"params": params}, batch_shape, method=RSSM.initial)
 
 
-def reset_where_first(rssm: RSSM, params, state: dict, action, is_first):
-    """prev state and prev action × (1 − is_first), plus the initial state where is_first."""
+def reset_where_first(rssm: RSSM, params, state: dict, action, is_first, init=None):
+    """prev state and prev action × (1 − is_first), plus the initial state where is_first.
+    ``init``: the initial state, if already computed (observe hoists it out of its scan)."""
     keep = 1.0 - is_first.astype(f32)
-    init = initial_state(rssm, params, is_first.shape)
+    if init is None:
+        init = initial_state(rssm, params, is_first.shape)
 
     def mix(prev, first):
         k = keep.reshape(keep.shape + (1,) * (prev.ndim - keep.ndim))
@@ -132,9 +134,9 @@ def post_step(rssm: RSSM, params, state: dict, action, embed, noise) -> dict:
     return {"deter": deter, "stoch": dists.onehot_sample(logit, noise), "logit": logit}
 
 
-def obs_step(rssm: RSSM, params, state: dict, action, embed, is_first, noise):
+def obs_step(rssm: RSSM, params, state: dict, action, embed, is_first, noise, init=None):
     """Reset on is_first, then one posterior step. Returns (post, prior_logit)."""
-    state, action = reset_where_first(rssm, params, state, action, is_first)
+    state, action = reset_where_first(rssm, params, state, action, is_first, init)
     variables = {"params": params}
     deter = rssm.apply(variables, state, action, method=RSSM.sequence)
     prior_logit = rssm.apply(variables, deter, method=RSSM.prior)
@@ -154,8 +156,9 @@ def observe(cells: Sequence[tuple[RSSM, Any]], embeds: Sequence[jax.Array], acti
     Returns a list, per cell, of (posts, prior_logits) with a (B, T) leading shape.
     """
     batch = is_first.shape[0]
+    inits = [initial_state(rssm, params, (batch,)) for rssm, params in cells]
     if states is None:
-        states = [initial_state(rssm, params, (batch,)) for rssm, params in cells]
+        states = inits
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (B, T, ...) <-> (T, B, ...)
 
     def step(carry, inputs):
@@ -163,7 +166,7 @@ def observe(cells: Sequence[tuple[RSSM, Any]], embeds: Sequence[jax.Array], acti
         outs, new_carry = [], []
         for i, (rssm, params) in enumerate(cells):
             post, prior_logit = obs_step(rssm, params, carry[i], action_t, embeds_t[i],
-                                         first_t, noises_t[i])
+                                         first_t, noises_t[i], inits[i])
             new_carry.append(post)
             outs.append((post, prior_logit))
         return new_carry, outs
