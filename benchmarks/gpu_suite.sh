@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# The GPU measurements of the project in one go, each stage under its own time limit, so one
+# lent machine session (10 minutes a command) produces every number. Results land in $OUT/*.jsonl.
+#   bash benchmarks/gpu_suite.sh envs        # env steps/s (hand, arm), renderer frames/s
+#   bash benchmarks/gpu_suite.sh train       # fused-loop throughput targets (issue 7)
+#   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
+set -u
+out=${OUT:-benchmarks/results}
+mkdir -p "$out"
+export PYTHONUNBUFFERED=1
+stage() {  # stage SECONDS COMMAND...: run one measurement, never longer than SECONDS
+  local limit=$1; shift
+  echo "=== $* (limit ${limit}s)"
+  timeout "$limit" "$@" 2>&1 | grep -v -i "warp"
+}
+case "${1:-envs}" in
+  envs)
+    stage 150 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none,20 \
+      --steps 25 --repeats 2
+    stage 100 python3 -m benchmarks.hand_env --out "$out" --envs 256,4096 --touch 92 \
+      --steps 25 --repeats 2
+    stage 120 python3 -m benchmarks.arm_env --out "$out" --envs 1024 --steps 25 --repeats 2 \
+      --variants cameras
+    stage 60 python3 -m benchmarks.render_bench --out "$out" --envs 1024 --size 64 \
+      --repeats 10 --methods primitive,mjx --scenes blind_pick
+    ;;
+  train)
+    stage 200 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
+      --method=scaffolder --size=large --train_ratio=16 --seeds=1 --chunks=2
+    stage 150 python3 -m benchmarks.throughput --out "$out" --env=blind_pick \
+      --method=scaffolder --size=small --train_ratio=512 --seeds=1 --chunks=2
+    ;;
+  scaling)
+    stage 200 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
+      --method=scaffolder,dreamerv3 --size=small --train_ratio=16 --seeds=1,8 --chunks=2
+    stage 150 python3 -m benchmarks.host_loop --out "$out" --env=blind_cube \
+      --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=30 --fused
+    ;;
+esac
