@@ -24,6 +24,10 @@ process with the same setup: AOT compile (``compile_s``), one untimed chunk, the
 ``--seconds`` have passed (one host sync per chunk, as in training). Its record carries
 ``fused_over_host`` = fused env steps/s over host env steps/s.
 
+The host record also carries ``collect_frac`` and ``learn_frac``: the shares of the timed wall
+time spent collecting (K acts and env steps with their transfers) and learning (NumPy sampling,
+the copy to the device and U updates, waited for at the end of each iteration).
+
 Records (one JSON line each) go to ``<out>/<date>-<card>.jsonl`` (benchmarks.common). The host
 record is written before the fused run starts; ``peak_mem_gb`` is the process's device peak so
 far, so the fused record's peak covers both phases (the fused one is the larger).
@@ -170,6 +174,16 @@ def init_host_loop(setup: loop.Setup, seed: int = 0) -> HostLoop:
         key=key, update_key=update_key, rng=np.random.default_rng(seed))
 
 
+def _pull_transition(setup: loop.Setup, env_state) -> dict:
+    """o_t, r_t and the flags of every env, copied to the host in one transfer."""
+    host = jax.device_get({"obs": replay_lib.select_stored(setup.task.obs_spec, env_state.obs),
+                           "reward": env_state.reward, "is_first": env_state.is_first,
+                           "is_terminal": env_state.terminated,
+                           "truncated": env_state.truncated})
+    host["is_last"] = host["is_terminal"] | host.pop("truncated")
+    return host
+
+
 def collect_step(h: HostLoop, random: bool = False) -> None:
     """One batched env step driven from Python: act (or a random action) on the device, the
     action to the host, the transition into the host replay, the action back to the env."""
@@ -192,16 +206,6 @@ def collect_step(h: HostLoop, random: bool = False) -> None:
     if use_explore is not None:  # the actor switches at each of this env's episode ends
         h.explore = np.where(is_last, ~h.explore, h.explore) & setup.agent.has_explore_policy
     h.env_steps += setup.schedule.num_envs
-
-
-def _pull_transition(setup: loop.Setup, env_state) -> dict:
-    """o_t, r_t and the flags of every env, copied to the host in one transfer."""
-    host = jax.device_get({"obs": replay_lib.select_stored(setup.task.obs_spec, env_state.obs),
-                           "reward": env_state.reward, "is_first": env_state.is_first,
-                           "is_terminal": env_state.terminated,
-                           "truncated": env_state.truncated})
-    host["is_last"] = host["is_terminal"] | host.pop("truncated")
-    return host
 
 
 def learn_step(h: HostLoop) -> None:
