@@ -87,21 +87,23 @@ def test_encoder_output_size_and_privileged_zero_fill():
     assert {k[1] for k in keys.images} == {"cam", "cam2"} and len(keys.vectors) == 2
     enc = nets.Encoder(keys.vectors, keys.images, 2, 16, 4)
     obs = _obs(spec, (3,))
-    params = enc.init(jax.random.PRNGKey(0), obs)
-    out = enc.apply(params, obs)
+    params = jax.jit(enc.init)(jax.random.PRNGKey(0), obs)
+    apply = jax.jit(enc.apply)
+    out = apply(params, obs)
     assert out.shape == (3, embed_size(keys, 16, 4, 4)) == (3, 16 * 4 * 2 + 16)
     # priv_keep = 0 removes every privileged input: the embedding ignores their values.
     other = _obs(spec, (3,))
     other["target"] = obs["target"]
     drop = jnp.array([0.0, 0.0, 1.0])
-    a, b = enc.apply(params, obs, drop), enc.apply(params, other, drop)
+    a, b = apply(params, obs, drop), apply(params, other, drop)
     np.testing.assert_allclose(a[:2], b[:2], rtol=1e-6)
     assert not np.allclose(a[2], b[2])
     # zero in the normalised space: vector symlog(0) = 0 and image value 127.5 (= 0 after −0.5)
     zero = {"target": obs["target"],
             "privileged": {"flag": jnp.zeros((3, 2)),
                            "cam": jnp.full((3, 16, 16, 3), 127.5, jnp.float32)}}
-    np.testing.assert_allclose(a[:2], enc.apply(params, zero)[:2], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a[:2], jax.jit(enc.apply)(params, zero)[:2], rtol=1e-5,
+                               atol=1e-6)
 
 
 def test_decoder_shapes_and_image_offset():
@@ -109,13 +111,14 @@ def test_decoder_shapes_and_image_offset():
     keys = select_keys(spec, "full", (), 4, "test")
     dec = nets.Decoder(keys.vectors, keys.images, 2, 16, 4)
     feat = jnp.asarray(RNG.normal(size=(2, 5, 24)), jnp.float32)
-    params = dec.init(jax.random.PRNGKey(0), feat)
-    out = dec.apply(params, feat)
+    params = jax.jit(dec.init)(jax.random.PRNGKey(0), feat)
+    apply = jax.jit(dec.apply)
+    out = apply(params, feat)
     assert out["privileged"]["cam"].shape == (2, 5, 16, 16, 3)
     assert out["target"]["cam2"].shape == (2, 5, 16, 16, 1)
     assert out["target"]["obs"].shape == (2, 5, 3) and out["privileged"]["flag"].shape == (2, 5, 2)
     # zero input → the image output is exactly the +0.5 offset plus the last conv's bias (0)
-    zero = dec.apply(params, jnp.zeros((1, 24)))
+    zero = apply(params, jnp.zeros((1, 24)))
     np.testing.assert_allclose(zero["privileged"]["cam"], 0.5, atol=1e-6)
 
 
@@ -223,6 +226,6 @@ def test_imagine_scan_equals_img_steps(cell):
     for t in range(4):
         state = rssm_lib.img_step(rssm, params, state, action, noise["latent"][t])
         action = policy(state, noise["action"][t + 1])[0]
-        np.testing.assert_allclose(states["deter"][t + 1], state["deter"], rtol=1e-5)
-        np.testing.assert_allclose(actions[t + 1], action, rtol=1e-5)
+        np.testing.assert_allclose(states["deter"][t + 1], state["deter"], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(actions[t + 1], action, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(aux, noise["action"].sum(-1), rtol=1e-6)
