@@ -12,7 +12,14 @@ The preset's switches (config.MethodConfig) decide which networks exist:
 
 One update (spec §4.1) is one pure function: world-model step, start states, π⁺ step, π⁻ step,
 v⁺ step, v step. If any loss or gradient is non-finite the whole update is discarded (the old
-state is kept) and ``metrics["nonfinite"]`` is 1.
+state is kept, ``skipped`` counts it) and ``metrics["nonfinite"]`` is 1.
+
+Two implementation choices keep the compiled program small (XLA compile time grows with the
+number of kernels, and so does GPU launch overhead):
+- all randomness of one update (or one acting step) comes from a single uniform draw
+  (``dists.uniform_noise``); samplers take that noise instead of PRNG keys;
+- each optimiser works on its parameter group flattened into one vector (``ravel_pytree``), so
+  clip + Adam is a handful of kernels instead of a dozen per leaf; optimiser states are flat.
 """
 
 from __future__ import annotations

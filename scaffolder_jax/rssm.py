@@ -4,7 +4,8 @@ observe (``lax.scan`` over T) and imagine (``lax.scan`` over H) with explicit pa
 A state is ``{"deter": (..., D), "stoch": (..., S, C) one-hot, "logit": (..., S, C)}``, all
 float32 (the recurrences run in float32; only the matmuls use the compute dtype).
 ``observe`` takes several (rssm, params) cells and scans them jointly: Scaffolder's two world
-models share one scan over time.
+models share one scan over time. Samples take uniform noise drawn up front (one draw per update,
+see ``dists.uniform_noise``), so the scans contain no PRNG work.
 """
 
 from __future__ import annotations
