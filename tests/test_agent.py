@@ -287,22 +287,26 @@ CHECKS = {"scaffolder": check_scaffolder, "dreamerv3": check_dreamerv3,
 
 @functools.cache
 def preset_run(method):
-    """(agent, initial state, compiled update, batch, state after 3 updates, metrics)."""
+    """(agent, compiled init, initial state, update, batch, state after 3 updates, metrics)."""
     agent = make_agent(method, PRESET_SPECS[method])
-    ts0 = compile_cpu(agent.init, jax.random.PRNGKey(0))(jax.random.PRNGKey(0))
+    init = compile_cpu(agent.init, jax.random.PRNGKey(0))
+    ts0 = init(jax.random.PRNGKey(0))
     batch = random_batch(agent)
     compiled = compile_cpu(agent.update, ts0, batch, jax.random.PRNGKey(0), 0)
-    update = lambda ts, batch, key, env_step=0: compiled(ts, batch, key, env_step)  # noqa: E731
+
+    def update(ts, batch, key, env_step=0):
+        return compiled(ts, batch, key, env_step)
+
     ts, all_metrics = ts0, []
     for i in range(3):
         ts, metrics = update(ts, random_batch(agent, seed=i), jax.random.PRNGKey(i), 0)
         all_metrics.append(metrics)
-    return agent, ts0, update, batch, ts, all_metrics
+    return agent, init, ts0, update, batch, ts, all_metrics
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_preset(method):
-    agent, ts0, update, batch, ts, all_metrics = preset_run(method)
+    agent, _, ts0, update, batch, ts, all_metrics = preset_run(method)
     for metrics in all_metrics:
         bad = {k: float(v) for k, v in metrics.items() if not np.isfinite(v)}
         assert not bad, bad
@@ -324,9 +328,8 @@ def test_preset(method):
 
 
 def test_vmap_over_seeds_equals_separate_runs():
-    agent, _, update, _, _, _ = preset_run("no_scaff_explore")
+    agent, init, _, update, _, _, _ = preset_run("no_scaff_explore")
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
-    init = compile_cpu(agent.init, keys[0])
     states = [init(k) for k in keys]
     batches = [random_batch(agent, seed=10 + i) for i in range(2)]
     stack = lambda *xs: jnp.stack(xs)  # noqa: E731
@@ -343,6 +346,18 @@ def test_vmap_over_seeds_equals_separate_runs():
             np.testing.assert_allclose(a[i], b, rtol=2e-4, atol=1e-6)
     # the two seeds really are different runs
     assert not np.allclose(vmetrics["loss/model"][0], vmetrics["loss/model"][1])
+    # init and act vmap the same way
+    vstates = compile_cpu(jax.vmap(agent.init), keys)(keys)
+    assert leaves_equal(vstates, jax.tree.map(stack, *states))
+    obs = jax.tree.map(lambda x: x[:, :, 0], jax.tree.map(stack, *batches)["obs"])
+    carry = jax.tree.map(stack, *[agent.initial_carry(B)] * 2)
+    first, policy = jnp.ones((2, B), bool), jnp.zeros((2, B), bool)
+    args = (vstates, carry, obs, first, keys, policy)
+    vcarry, vaction = compile_cpu(jax.vmap(agent.act), *args)(*args)
+    act = jax.jit(agent.act)
+    for i in range(2):
+        _, action = act(*jax.tree.map(lambda x: x[i], args))
+        np.testing.assert_allclose(vaction[i], action, rtol=1e-5, atol=1e-6)
 
 
 # --------------------------------------------------------------------------------------------
@@ -397,7 +412,7 @@ def test_backprop_actor_loss_flows_through_nli_but_updates_only_the_actor():
 
 def _actor_grads_and_step(agent):
     """Gradient of π⁻'s loss w.r.t. every param, and which params π⁻'s update step changes."""
-    ts = agent.init(jax.random.PRNGKey(0))
+    ts = compile_cpu(agent.init, jax.random.PRNGKey(0))(jax.random.PRNGKey(0))
     params = jax.tree.map(lambda x: x + 0.05 * jnp.sign(x + 0.1), ts.params)  # non-zero heads
     n = 4
     start = rssm_lib.initial_state(agent.wm.rssm, params["wm"]["rssm"], (n,))
