@@ -104,6 +104,8 @@ PRESET_SPECS = {"scaffolder": "image", "dreamerv3": "image", "dreamerv3_privileg
                 "no_scaff_critic": "bumps_2d", "no_scaff_explore": "car_flag",
                 "no_scaff_repr": "car_flag"}
 assert set(PRESET_SPECS) == set(METHODS)
+# one preset runs at the default precision (bfloat16 compute, float32 params and losses)
+PRESET_OVERRIDES = {"informed_dreamer": {"precision": "bfloat16"}}
 
 
 def actor_probe(agent, params, seed=0):
@@ -288,7 +290,7 @@ CHECKS = {"scaffolder": check_scaffolder, "dreamerv3": check_dreamerv3,
 @functools.cache
 def preset_run(method):
     """(agent, compiled init, initial state, update, batch, state after 3 updates, metrics)."""
-    agent = make_agent(method, PRESET_SPECS[method])
+    agent = make_agent(method, PRESET_SPECS[method], **PRESET_OVERRIDES.get(method, {}))
     init = compile_cpu(agent.init, jax.random.PRNGKey(0))
     ts0 = init(jax.random.PRNGKey(0))
     batch = random_batch(agent)
@@ -316,6 +318,7 @@ def test_preset(method):
         assert f"loss/{term}" in metrics
     assert int(ts.updates) == 3 and int(ts.skipped) == 0
     assert changed(ts0.params, ts.params, ts.params) == set(ts.params)
+    assert {x.dtype for x in jax.tree.leaves(ts.params)} == {jnp.dtype(jnp.float32)}
     assert "actor/return_mean" in metrics and "actor/entropy" in metrics
     assert "actor/adv_std" in metrics and "grad_norm/model" in metrics
     # NaN in a loss is flagged and the update is discarded
