@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements of the project in one go, each stage under its own time limit, so one
 # lent machine session (10 minutes a command) produces every number. Results land in $OUT/*.jsonl.
+#   bash benchmarks/gpu_suite.sh priority    # the headline numbers, if one session is all
 #   bash benchmarks/gpu_suite.sh envs        # env steps/s (hand, arm), renderer frames/s
 #   bash benchmarks/gpu_suite.sh train       # fused-loop throughput targets (issue 7)
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
@@ -14,6 +15,16 @@ stage() {  # stage SECONDS COMMAND...: run one measurement, never longer than SE
   timeout "$limit" "$@" 2>&1 | grep -v -i "warp"
 }
 case "${1:-envs}" in
+  priority)  # the most important numbers first, when only one machine session can be had
+    stage 130 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none \
+      --steps 25 --repeats 2
+    stage 190 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
+      --method=scaffolder --size=large --train_ratio=16 --seeds=1 --chunks=2
+    stage 150 python3 -m benchmarks.throughput --out "$out" --env=blind_pick \
+      --method=scaffolder --size=small --train_ratio=512 --seeds=1 --chunks=2
+    stage 70 python3 -m benchmarks.arm_env --out "$out" --tasks blind_pick --envs 1024 \
+      --steps 25 --repeats 2 --variants cameras
+    ;;
   envs)
     stage 150 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none,20 \
       --steps 25 --repeats 2
