@@ -9,10 +9,17 @@ order:
 1. ``--configs=a,b``: named blocks (:data:`BLOCKS`, e.g. ``debug``), applied left to right;
 2. ``--<group>.<field>=<value>`` dotted overrides, e.g. ``--agent.actor_opt.lr=1e-4``,
    ``--run.num_envs=8``, ``--task.episode_length=50``, each parsed by its field's type;
-3. the plain flags ``--steps``, ``--eval_every``, ``--seeds``.
+3. the plain flags ``--steps``, ``--eval_every``, ``--seeds``, ``--devices``.
 
 The resolved tree is written to ``<logdir>/config.yaml``. Rerunning the same command (same
 logdir) resumes from the newest checkpoint. Bad input exits with code 2 naming the valid choices.
+
+Devices: the seeds are sharded over all visible devices (``--devices=N``: the first N; the seed
+count must be a multiple of N), each seed's envs as well over ``--run.env_devices`` of them. The
+same command runs on 1 or N devices, and a run may resume on another number of devices. With the
+multi-host environment variables set (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``,
+``JAX_PROCESS_ID``, or a multi-task Slurm/Open MPI job), every host runs the same command and
+``jax.distributed`` joins them (``scaffolder_jax.distributed``).
 """
 
 from __future__ import annotations
@@ -47,7 +54,7 @@ BLOCKS: dict[str, dict[str, Any]] = {
 # Fields that may change between the original command and a resume of it.
 RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.eval_every", "run.video",
                      "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
-                     "agent.budget", "logdir")
+                     "run.devices", "run.env_devices", "agent.budget", "logdir")
 
 
 class UsageError(Exception):
@@ -220,7 +227,8 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
                              f"use --env/--method/--size/--logdir for the top-level choices")
         tree = apply_dotted(tree, key, value)
     plain = {"run.steps": args.steps, "run.eval_every": args.eval_every,
-             "run.seeds": parse_seeds(args.seeds) if args.seeds else None}
+             "run.seeds": parse_seeds(args.seeds) if args.seeds else None,
+             "run.devices": args.devices}
     for key, value in plain.items():
         if value is not None:
             tree = apply_dotted(tree, key, value)
@@ -293,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--size", choices=sizes, metavar="SIZE",
                         help="model size (default: the task's)")
     parser.add_argument("--seeds", help="number of seeds (4 = seeds 0..3) or a list (0,3,7)")
+    parser.add_argument("--devices", type=_parse_int,
+                        help="devices to shard the seeds over (default: all visible; the seed "
+                             "count must divide evenly over them)")
     parser.add_argument("--steps", type=_parse_int, help="env-step budget (default: the task's)")
     parser.add_argument("--eval_every", type=_parse_int, help="env steps between evaluations")
     parser.add_argument("--logdir", help="output folder (default logs/<env>/<method>-<size>); "
@@ -335,16 +346,21 @@ def build(experiment: Experiment):
 
 
 def main(argv: list[str] | None = None) -> int:
+    from scaffolder_jax import distributed
+
+    distributed.initialize()  # several hosts: join them before anything touches a device
     experiment = parse_args(sys.argv[1:] if argv is None else argv)
     logdir = pathlib.Path(experiment.logdir)
     try:
         check_resume_config(logdir, experiment)
-    except UsageError as error:
+        setup = build(experiment)
+    except (UsageError, distributed.DeviceLayoutError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    setup = build(experiment)
-    logdir.mkdir(parents=True, exist_ok=True)
-    (logdir / "config.yaml").write_text(yaml.safe_dump(to_plain(experiment), sort_keys=False))
+    if distributed.is_main_process():
+        logdir.mkdir(parents=True, exist_ok=True)
+        (logdir / "config.yaml").write_text(yaml.safe_dump(to_plain(experiment),
+                                                           sort_keys=False))
     from scaffolder_jax import loop
 
     loop.train(setup, logdir)

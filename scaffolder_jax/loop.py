@@ -2,8 +2,11 @@
 
 One ``RunState`` pytree holds everything a run changes: the agent's train state, the batched env
 state, the acting carry, the per-env policy flag, the replay, the rng and integer counters.
-Independent seeds are its leading axis on every leaf (``jax.vmap`` over seeds), so a later change
-can shard that axis over a ``jax.sharding.Mesh`` without touching the functions below.
+Independent seeds are its leading axis on every leaf (``jax.vmap`` over seeds). On several
+devices (``run.devices``) that axis is sharded over the ``seeds`` axis of a ``jax.sharding.Mesh``
+(``scaffolder_jax.distributed``), optionally each seed's envs and replay over its ``envs`` axis
+(``run.env_devices``); the jitted functions below declare that layout for their inputs and
+outputs, so the state stays sharded from initialisation through every chunk and checkpoint.
 
 One chunk (``make_train_chunk``) is, per seed::
 
@@ -51,6 +54,7 @@ import numpy as np
 from flax import struct
 
 from envs_mjx import core
+from scaffolder_jax import distributed
 from scaffolder_jax import replay as replay_lib
 from scaffolder_jax.checkpoint import Checkpointer
 from scaffolder_jax.logger import Logger, progress_line
@@ -85,6 +89,8 @@ class RunConfig:
     video: bool = True                   # evaluation videos where the env can render
     video_fps: int = 20
     memory_fraction: float = 0.9         # share of device memory the run may plan to use
+    devices: int = 0                     # devices to spread the seeds over (0: all visible)
+    env_devices: int = 1                 # devices each seed's envs and replay are split over
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,20 +166,24 @@ class Setup:
     schedule: Schedule
     train_env: core.Env
     eval_env: core.Env
+    mesh: jax.sharding.Mesh | None = None   # None: everything on the first device
 
 
 def make_setup(task: core.Env, agent, run: RunConfig, batch_size: int,
                batch_length: int) -> Setup:
-    """``task``: an unwrapped env (``envs_mjx.make(name)``); ``agent``: an ``Agent``."""
+    """``task``: an unwrapped env (``envs_mjx.make(name)``); ``agent``: an ``Agent``. The mesh
+    comes from ``run.devices``/``run.env_devices`` (``distributed.DeviceLayoutError`` if the
+    seeds or envs do not divide evenly over it)."""
     for name in ("eval_episodes", "eval_every", "num_envs", "chunk_steps"):
         if getattr(run, name) < 1:
             raise ValueError(f"run.{name} must be >= 1, got {getattr(run, name)}")
     if not run.seeds or len(set(run.seeds)) != len(run.seeds):
         raise ValueError(f"run.seeds must be distinct and non-empty, got {run.seeds}")
     schedule = make_schedule(run, batch_size, batch_length)
+    mesh = distributed.make_mesh(run.devices, run.env_devices, len(run.seeds), run.num_envs)
     return Setup(task=task, agent=agent, run=run, schedule=schedule,
                  train_env=core.wrap_for_training(task, run.num_envs),
-                 eval_env=core.wrap_for_training(task, run.eval_episodes))
+                 eval_env=core.wrap_for_training(task, run.eval_episodes), mesh=mesh)
 
 
 def _init_one(setup: Setup, key: jax.Array) -> RunState:
@@ -195,26 +205,83 @@ def seed_keys(seeds) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
 
 
+def _shapes(setup: Setup, seeds=None):
+    keys = seed_keys(setup.run.seeds if seeds is None else seeds)
+    return jax.eval_shape(jax.vmap(functools.partial(_init_one, setup)), keys)
+
+
+def _along_envs(mesh, num_envs: int, env_axis: int, subtree, where: str):
+    """``subtree``'s leaves sharded over seeds and, on axis ``env_axis``, over envs."""
+    sharding = distributed.env_sharding(mesh, env_axis)
+
+    def leaf(path, x):
+        if len(x.shape) <= env_axis or x.shape[env_axis] != num_envs:
+            raise ValueError(f"{where}{jax.tree_util.keystr(path)} has shape {x.shape}, not "
+                             f"num_envs={num_envs} on axis {env_axis}: cannot shard its envs")
+        return sharding
+
+    return jax.tree_util.tree_map_with_path(leaf, subtree)
+
+
+@functools.lru_cache(maxsize=8)
+def state_sharding(setup: Setup) -> RunState | None:
+    """A ``NamedSharding`` per leaf of the run state (None without a mesh): every leaf's seed
+    axis over the mesh's ``seeds`` axis; with ``run.env_devices > 1`` also the env axis of the
+    envs, acting carry, policy flags (axis 1) and replay steps (axis 2) over ``envs`` (agent,
+    rng and counters are then replicated inside each seed's group of devices)."""
+    if setup.mesh is None:
+        return None
+    shapes = _shapes(setup)
+    shardings = jax.tree.map(lambda _: distributed.seed_sharding(setup.mesh), shapes)
+    if setup.run.env_devices == 1:
+        return shardings
+    envs = functools.partial(_along_envs, setup.mesh, setup.schedule.num_envs)
+    return shardings.replace(
+        env=envs(1, shapes.env, "env"), carry=envs(1, shapes.carry, "carry"),
+        explore=envs(1, shapes.explore, "explore"),
+        replay=shardings.replay.replace(steps=envs(2, shapes.replay.steps, "replay.steps")))
+
+
+def seeds_sharding(setup: Setup):
+    """The layout of per-seed values (chunk outputs, evaluation keys and results)."""
+    return None if setup.mesh is None else distributed.seed_sharding(setup.mesh)
+
+
+def _replicated(setup: Setup):
+    return None if setup.mesh is None else distributed.replicated(setup.mesh)
+
+
 @functools.lru_cache(maxsize=8)
 def _jitted_init(setup: Setup):
-    return jax.jit(jax.vmap(functools.partial(_init_one, setup)))
+    init = jax.vmap(functools.partial(_init_one, setup))
+    if setup.mesh is None:
+        return jax.jit(init)
+    # Created in place, shard by shard: the whole state never has to fit on one device.
+    return jax.jit(init, in_shardings=_replicated(setup), out_shardings=state_sharding(setup))
 
 
 def init_run_state(setup: Setup, seeds=None, sharding=None) -> RunState:
     """A fresh ``RunState`` with a leading seed axis (default: ``setup.run.seeds``).
 
-    Its arrays are committed to ``sharding`` (default: the first device), exactly like a state
-    restored from a checkpoint, so fresh and restored states hit the same compiled chunk. A
-    ``NamedSharding`` over a mesh axis for the seeds spreads seeds over devices."""
-    keys = seed_keys(setup.run.seeds if seeds is None else seeds)
+    Its arrays are committed to ``sharding`` (default: the setup's layout, ``state_sharding``,
+    or the first device without a mesh), exactly like a state restored from a checkpoint, so
+    fresh and restored states hit the same compiled chunk."""
+    keys = np.asarray(seed_keys(setup.run.seeds if seeds is None else seeds))
     state = _jitted_init(setup)(keys)
+    if sharding is None and setup.mesh is not None:
+        return state
     sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
     return jax.device_put(state, sharding)
 
 
 def abstract_run_state(setup: Setup, seeds=None):
-    keys = seed_keys(setup.run.seeds if seeds is None else seeds)
-    return jax.eval_shape(jax.vmap(functools.partial(_init_one, setup)), keys)
+    """``jax.ShapeDtypeStruct`` leaves of the run state, with the setup's shardings where it
+    has a mesh (the target of compilation and of a checkpoint restore)."""
+    shapes = _shapes(setup, seeds)
+    if setup.mesh is None:
+        return shapes
+    return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                        shapes, state_sharding(setup))
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,9 +356,22 @@ def _prefill_one(setup: Setup, state: RunState) -> RunState:
     return state
 
 
+def _state_jit(setup: Setup, fn, in_rest=(), out_rest=None, donate: bool = True):
+    """``jax.jit(fn)`` whose first argument and output are the run state; with a mesh the
+    state's layout is declared on both sides so every output stays sharded like the input.
+    ``in_rest``: shardings of the other arguments; ``out_rest``: of the other outputs."""
+    donate_argnums = (0,) if donate else ()
+    if setup.mesh is None:
+        return jax.jit(fn, donate_argnums=donate_argnums)
+    state = state_sharding(setup)
+    outputs = state if out_rest is None else (state, out_rest)
+    return jax.jit(fn, in_shardings=(state, *in_rest), out_shardings=outputs,
+                   donate_argnums=donate_argnums)
+
+
 def make_prefill(setup: Setup):
     """jit(vmap over seeds) of the random-action prefill (spec §5.3 step 1)."""
-    return jax.jit(jax.vmap(functools.partial(_prefill_one, setup)), donate_argnums=0)
+    return _state_jit(setup, jax.vmap(functools.partial(_prefill_one, setup)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -355,7 +435,7 @@ def make_train_chunk(setup: Setup):
     donated. ``outputs`` holds, per seed, the mean of every update metric over the chunk and
     ``collect/<policy>/{episodes, return_sum, score_sum, length_sum}`` (sums over the chunk)."""
     chunk = jax.vmap(functools.partial(_chunk_one, setup), in_axes=(0, None))
-    return jax.jit(chunk, donate_argnums=0)
+    return _state_jit(setup, chunk, in_rest=(_replicated(setup),), out_rest=seeds_sharding(setup))
 
 
 def full_chunk(setup: Setup) -> np.int32:
@@ -424,7 +504,11 @@ def make_evaluate(setup: Setup):
     """jit(vmap over seeds): ``evaluate(agent_states, keys, env_step) -> (results, frames)``;
     ``results[policy][k]``: (seeds, eval_episodes); ``frames``: env 0's states and a visibility
     mask (until its first episode ends) when videos are recorded, else None."""
-    return jax.jit(jax.vmap(functools.partial(_evaluate_one, setup), in_axes=(0, 0, None)))
+    evaluate = jax.vmap(functools.partial(_evaluate_one, setup), in_axes=(0, 0, None))
+    if setup.mesh is None:
+        return jax.jit(evaluate)
+    return jax.jit(evaluate, out_shardings=seeds_sharding(setup), in_shardings=(
+        state_sharding(setup).agent, seeds_sharding(setup), _replicated(setup)))
 
 
 def eval_keys(seeds, env_step: int) -> jax.Array:
@@ -459,13 +543,20 @@ def render_frames(render, states, visible) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def _shard_shape(x) -> tuple[int, ...]:
+    sharding = getattr(x, "sharding", None)
+    return tuple(x.shape) if sharding is None else tuple(sharding.shard_shape(x.shape))
+
+
 def tree_bytes(tree) -> int:
-    return int(sum(math.prod(x.shape) * np.dtype(x.dtype).itemsize
+    """Bytes of ``tree`` on one device: a sharded leaf counts its shard only."""
+    return int(sum(math.prod(_shard_shape(x)) * np.dtype(x.dtype).itemsize
                    for x in jax.tree.leaves(tree)))
 
 
 def memory_plan(abstract_state: RunState, compiled_chunk=None) -> dict:
-    """Bytes of the run state (replay and agent separately) and of the chunk's temporaries."""
+    """Bytes per device of the run state (replay and agent separately) and of the chunk's
+    temporaries."""
     plan = {"replay": tree_bytes(abstract_state.replay), "agent": tree_bytes(abstract_state.agent),
             "state": tree_bytes(abstract_state), "temp": 0}
     if compiled_chunk is not None:
@@ -533,13 +624,13 @@ def compile_run(setup: Setup, abstract_state: RunState) -> Compiled:
 
 def host_counters(state: RunState) -> dict:
     """Counters of every seed as numpy arrays (one small device-to-host copy)."""
-    return {k: np.asarray(v) for k, v in jax.device_get(state.counters).items()}
+    return {k: np.asarray(v) for k, v in distributed.to_host(state.counters).items()}
 
 
 def chunk_records(outputs: dict, counters: dict) -> list[dict]:
     """Per-seed flat records: update-metric means, training-episode means per policy (only
     where episodes ended in the chunk) and the cumulative counters."""
-    outputs = jax.device_get(outputs)
+    outputs = distributed.to_host(outputs)
     records = []
     for seed_index in range(len(next(iter(counters.values())))):
         record = {}
@@ -580,9 +671,9 @@ def check_nonfinite(counters: dict, run: RunConfig, logger, previous_total=None)
 def run_evaluation(setup: Setup, compiled: Compiled, state: RunState, logger) -> dict:
     """Evaluate every seed, write scores.jsonl (and a video of seed 0); returns the results."""
     step = int(host_counters(state)["env_steps"][0])
-    keys = eval_keys(setup.run.seeds, step)
-    results, frames = compiled.evaluate(state.agent, keys, jnp.asarray(step, jnp.int32))
-    results = jax.device_get(results)
+    keys = np.asarray(eval_keys(setup.run.seeds, step))  # host values: placed by evaluate
+    results, frames = compiled.evaluate(state.agent, keys, np.int32(step))
+    results = distributed.to_host(results)
     for policy, values in results.items():
         per_seed = [{k: v[i] for k, v in values.items()} for i in range(len(setup.run.seeds))]
         logger.write_scores(step, policy, per_seed)
@@ -591,8 +682,9 @@ def run_evaluation(setup: Setup, compiled: Compiled, state: RunState, logger) ->
         f"{p} score {s:.3f}" for p, s in summary.items()))
     if frames is not None:
         states, visible = frames
-        first_seed = jax.tree.map(lambda x: x[0], states)
-        rgb = render_frames(compiled.render, first_seed, visible[0])
+        first_seed, first_visible = distributed.addressable(
+            jax.tree.map(lambda x: x[0], (states, visible)))
+        rgb = render_frames(compiled.render, first_seed, first_visible)
         if len(rgb):
             logger.write_video("eval_target", step, rgb, setup.run.video_fps)
     return results
@@ -646,6 +738,14 @@ def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: i
     return state, counters
 
 
+def process_logdir(logdir: pathlib.Path) -> pathlib.Path:
+    """Where this process logs: the logdir for process 0, ``logdir/process_<i>`` for the other
+    processes of a multi-host run (they compute the same records; only one copy is the run's)."""
+    if distributed.is_main_process():
+        return logdir
+    return logdir / f"process_{jax.process_index()}"
+
+
 def train(setup: Setup, logdir, logger=None) -> RunState | None:
     """Run (or resume) training until ``run.steps`` env steps; returns the final run state
     (None when the logdir already holds a complete run: nothing is compiled then).
@@ -660,11 +760,11 @@ def train(setup: Setup, logdir, logger=None) -> RunState | None:
     checkpointer = Checkpointer(logdir / "checkpoints")
     latest = checkpointer.latest_step()
     if latest is not None and latest >= run.steps:
-        (logger or Logger(logdir, run.seeds, tensorboard=False)).print(
+        (logger or Logger(process_logdir(logdir), run.seeds, tensorboard=False)).print(
             f"the run in {logdir} is already complete ({latest:,} env steps)")
         checkpointer.close()
         return None
-    own_logger, logger = logger is None, logger or Logger(logdir, run.seeds)
+    own_logger, logger = logger is None, logger or Logger(process_logdir(logdir), run.seeds)
     compiled, state = _prepare(setup, checkpointer, logger)
     counters = host_counters(state)
     step = evaluated_at = int(counters["env_steps"][0])
