@@ -34,14 +34,14 @@ from experiments import run as cli
 from scaffolder_jax import distributed, loop
 from scaffolder_jax.logger import read_jsonl
 
-# LLVM at -O0 (XLA's own optimisations unchanged) compiles the agent about a third faster; both
-# variants of every comparison run under the same flags.
-XLA_FLAGS = "--xla_force_host_platform_device_count={} --xla_backend_optimization_level=0"
 TOLERANCE = 2e-6
 
 
 def subprocess_env(devices: int, **extra) -> dict:
-    flags = " ".join([os.environ.get("XLA_FLAGS", ""), XLA_FLAGS.format(devices)]).strip()
+    """This process's environment (conftest's XLA_FLAGS and compile cache included) with
+    ``devices`` forced CPU devices."""
+    forced = f"--xla_force_host_platform_device_count={devices}"
+    flags = " ".join([os.environ.get("XLA_FLAGS", ""), forced]).strip()
     return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags, **extra}
 
 
