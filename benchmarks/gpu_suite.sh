@@ -47,4 +47,12 @@ case "${1:-envs}" in
     stage 150 python3 -m benchmarks.host_loop --out "$out" --env=blind_cube \
       --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=30 --fused
     ;;
+  learn)  # issue 4: blind_nav, 4 seeds of each bound and scaffolder; summaries to $out
+    for method in scaffolder dreamerv3 dreamerv3_privileged; do
+      stage 170 python3 -m experiments.run --env=blind_nav --method=$method --seeds=4 \
+        --steps=${LEARN_STEPS:-20000} --eval_every=5000 --logdir=/tmp/learn/$method
+      cp /tmp/learn/$method/scores.jsonl "$out/blind_nav-$method-scores.jsonl"
+      tail -n 3 /tmp/learn/$method/metrics.jsonl > "$out/blind_nav-$method-metrics-tail.jsonl"
+    done
+    ;;
 esac
