@@ -9,6 +9,10 @@ checkpoint is complete (the run state is donated to the next chunk right after a
 while orbax deletes an old checkpoint can leave a half-deleted old step; opening the directory
 again prunes it, and ``restore_latest`` falls back to an older checkpoint if the newest does not
 load.
+
+Sharded states (several devices) are saved shard by shard and restored into the shardings of the
+restore target (``loop.abstract_run_state`` carries the run's), so a run can resume on another
+number of devices.
 """
 
 from __future__ import annotations

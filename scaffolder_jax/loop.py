@@ -356,17 +356,15 @@ def _prefill_one(setup: Setup, state: RunState) -> RunState:
     return state
 
 
-def _state_jit(setup: Setup, fn, in_rest=(), out_rest=None, donate: bool = True):
-    """``jax.jit(fn)`` whose first argument and output are the run state; with a mesh the
-    state's layout is declared on both sides so every output stays sharded like the input.
+def _state_jit(setup: Setup, fn, in_rest=(), out_rest=None):
+    """``jax.jit(fn)`` whose first argument (donated) and output are the run state; with a mesh
+    the state's layout is declared on both sides so every output stays sharded like the input.
     ``in_rest``: shardings of the other arguments; ``out_rest``: of the other outputs."""
-    donate_argnums = (0,) if donate else ()
     if setup.mesh is None:
-        return jax.jit(fn, donate_argnums=donate_argnums)
+        return jax.jit(fn, donate_argnums=0)
     state = state_sharding(setup)
     outputs = state if out_rest is None else (state, out_rest)
-    return jax.jit(fn, in_shardings=(state, *in_rest), out_shardings=outputs,
-                   donate_argnums=donate_argnums)
+    return jax.jit(fn, in_shardings=(state, *in_rest), out_shardings=outputs, donate_argnums=0)
 
 
 def make_prefill(setup: Setup):
@@ -583,10 +581,11 @@ def check_memory(plan: dict, limit: int | None, fraction: float = 0.9) -> None:
     if plan["total"] > fraction * limit:
         rest = plan["state"] - plan["replay"] - plan["agent"]
         raise MemoryError(
-            f"the run needs {plan['total']:,} bytes of device memory (replay {plan['replay']:,}, "
-            f"agent {plan['agent']:,}, rest of the state {rest:,}, chunk temporaries "
-            f"{plan['temp']:,}) but the device allows {limit:,} bytes (x {fraction} usable); "
-            f"lower --run.replay_size, --seeds, the model size or --run.num_envs")
+            f"the run needs {plan['total']:,} bytes of memory per device (replay "
+            f"{plan['replay']:,}, agent {plan['agent']:,}, rest of the state {rest:,}, chunk "
+            f"temporaries {plan['temp']:,}) but the device allows {limit:,} bytes (x {fraction} "
+            f"usable); lower --run.replay_size, --seeds, the model size or --run.num_envs, or "
+            f"spread the seeds over more --devices")
 
 
 # --------------------------------------------------------------------------------------------

@@ -243,3 +243,23 @@ def test_two_processes_join_into_one_mesh(tmp_path):
         assert facts["gathered"] == [1.0, 11.0, 21.0, 31.0]
         assert facts["first"] == 1.0
         assert facts["main"] == (index == 0)
+
+
+# --------------------------------------------------------------------------------------------
+# benchmarks/scaling.py (measured on GPUs only; here its arithmetic and its input checks)
+# --------------------------------------------------------------------------------------------
+
+
+def test_scaling_benchmark_efficiency_and_arguments():
+    from benchmarks import scaling
+
+    assert scaling.efficiency(300.0, 100.0, 4) == 0.75
+    assert scaling.efficiency(800.0, 100.0, 8) == 1.0
+    args, extra = scaling.parse(["--env=blind_cube", "--seeds_per_device=1,8",
+                                 "--run.video=false"])
+    assert args.seeds_per_device == [1, 8] and extra == ["--run.video=false"]
+    assert (args.devices, args.env_devices, args.method) == (0, 1, "scaffolder")
+    with pytest.raises(SystemExit):
+        scaling.parse(["--env=blind_cube", "--seeds_per_device=0"])
+    with pytest.raises(SystemExit, match="N >= 2 devices; --devices=0 with 1 visible"):
+        scaling.device_count(0)  # this process has one CPU device
