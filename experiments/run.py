@@ -276,6 +276,16 @@ def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
         details = "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed[:10])
         raise UsageError(f"{logdir} holds a run with a different config ({details}); resume "
                          f"with the original flags or choose another --logdir")
+    # The replay holds min(replay_size, steps) steps (spec §11), so a budget change below the
+    # replay size would change the stored arrays' shapes: refuse it with the reason.
+    replay_size = new.get("run.replay_size")
+    old_steps, new_steps = old.get("run.steps"), new.get("run.steps")
+    if (old_steps != new_steps and replay_size is not None and old_steps is not None
+            and min(old_steps, replay_size) != min(new_steps, replay_size)):
+        raise UsageError(
+            f"{logdir}: changing --steps from {old_steps} to {new_steps} would resize the replay "
+            f"(it holds min(replay_size={replay_size}, steps) steps); resume with "
+            f"--steps={old_steps}, or start the run with --run.replay_size <= both budgets")
 
 
 # --------------------------------------------------------------------------------------------

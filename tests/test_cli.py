@@ -103,3 +103,18 @@ def test_overrides_are_parsed_by_field_type():
     assert (default.size, default.run.train_ratio, default.run.steps) == ("xsmall", 512, 250_000)
     assert default.run.eval_every == 10_000 and default.run.num_envs == 4
     assert default.logdir == "logs/blind_nav/scaffolder-xsmall"
+
+
+def test_resume_refuses_a_budget_change_that_would_resize_the_replay(tmp_path):
+    # debug: replay_size 2000. A budget of 110 holds 110 steps; 5000 would hold 2000.
+    base = ["--env=blind_nav", "--configs=debug", f"--logdir={tmp_path}"]
+    original = cli.parse_args(base + ["--steps=110"])
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(cli.to_plain(original)))
+    with pytest.raises(cli.UsageError, match="resize the replay"):
+        cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=5000"]))
+    cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=110"]))  # same: fine
+    # Both budgets above the replay size: the replay keeps its shape, so extending is allowed.
+    (tmp_path / "config.yaml").write_text(
+        yaml.safe_dump(cli.to_plain(cli.parse_args(base + ["--steps=3000"]))))
+    cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=9000"]))
