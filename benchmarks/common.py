@@ -113,3 +113,49 @@ def markdown_table(records: list[dict], columns: list[str]) -> str:
     for record in records:
         lines.append("| " + " | ".join(_cell(record.get(name)) for name in columns) + " |")
     return "\n".join(lines)
+
+
+def random_rollout_fn(env, steps: int):
+    """jit of ``steps`` env steps with uniform random actions drawn inside one ``lax.scan``;
+    ``rollout(state, key) -> (state, summed reward)``. ``env`` is batched (``wrap_for_training``)."""
+    import jax.numpy as jnp
+
+    def body(carry, key):
+        state, reward_sum = carry
+        state = env.step(state, env.action_spec.sample(key, env.batch_shape))
+        return (state, reward_sum + state.reward.sum()), None
+
+    def rollout(state, key):
+        (state, reward_sum), _ = jax.lax.scan(body, (state, jnp.zeros(())),
+                                              jax.random.split(key, steps))
+        return state, reward_sum
+
+    return jax.jit(rollout)
+
+
+def time_random_rollout(env, steps: int, repeats: int) -> dict:
+    """Env steps/s of a batched env under random actions: compile + warm-up once, then the
+    fastest of ``repeats`` timed rollouts (each ending in ``block_until_ready``)."""
+    import time
+
+    import jax.numpy as jnp
+
+    num_envs = env.batch_shape[0]
+    # A jitted reset gives the state the exact dtypes the rollout returns (an eager one can
+    # leave weak types), so the timed calls reuse the warm-up's executable.
+    state = jax.block_until_ready(jax.jit(env.reset)(jax.random.key(0)))
+    rollout = random_rollout_fn(env, steps)
+    start = time.perf_counter()
+    state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))  # compile + warm-up
+    compile_s = time.perf_counter() - start
+    times = []
+    for repeat in range(repeats):
+        start = time.perf_counter()
+        state, reward_sum = jax.block_until_ready(rollout(state, jax.random.key(2 + repeat)))
+        times.append(time.perf_counter() - start)
+    if rollout._cache_size() != 1:
+        raise RuntimeError("the rollout was compiled more than once; timings are not clean")
+    return {"steps_per_s": num_envs * steps / min(times), "seconds": min(times),
+            "compile_and_first_run_s": compile_s,
+            "unstable_episodes": int(state.info["unstable_count"].sum()),
+            "finite": bool(jnp.isfinite(reward_sum))}

@@ -29,6 +29,8 @@ import sys
 import time
 
 import jax
+
+from benchmarks import common
 import jax.numpy as jnp
 
 with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import notes to stdout
@@ -46,42 +48,11 @@ def _make_env(touch: str) -> BlindCube:
     return env
 
 
-def _rollout_fn(env, steps: int):
-    def body(carry, key):
-        state, reward_sum = carry
-        state = env.step(state, env.action_spec.sample(key, env.batch_shape))
-        return (state, reward_sum + state.reward.sum()), None
-
-    def rollout(state, key):
-        (state, reward_sum), _ = jax.lax.scan(body, (state, jnp.zeros(())),
-                                              jax.random.split(key, steps))
-        return state, reward_sum
-
-    return jax.jit(rollout)
-
-
 def measure(touch: str, num_envs: int, steps: int, repeats: int) -> dict:
     start = time.perf_counter()
     env = wrap_for_training(_make_env(touch), num_envs=num_envs)
     build_s = time.perf_counter() - start
-    # A jitted reset gives the state the exact dtypes the rollout returns (an eager one can
-    # leave weak types), so the timed calls reuse the warm-up's executable.
-    state = jax.block_until_ready(jax.jit(env.reset)(jax.random.key(0)))
-    rollout = _rollout_fn(env, steps)
-    start = time.perf_counter()
-    state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))  # compile + warm-up
-    compile_s = time.perf_counter() - start
-    times = []
-    for repeat in range(repeats):
-        start = time.perf_counter()
-        state, reward_sum = jax.block_until_ready(rollout(state, jax.random.key(2 + repeat)))
-        times.append(time.perf_counter() - start)
-    if rollout._cache_size() != 1:
-        raise RuntimeError("the rollout was compiled more than once; timings are not clean")
-    unstable = int(state.info["unstable_count"].sum())
-    return {"steps_per_s": num_envs * steps / min(times), "seconds": min(times),
-            "compile_and_first_run_s": compile_s, "env_build_s": build_s,
-            "unstable_episodes": unstable, "finite": bool(jnp.isfinite(reward_sum))}
+    return {**common.time_random_rollout(env, steps, repeats), "env_build_s": build_s}
 
 
 def main(argv: list[str] | None = None) -> int:
