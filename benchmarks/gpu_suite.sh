@@ -16,9 +16,9 @@ stage() {  # stage SECONDS COMMAND...: run one measurement, never longer than SE
 }
 case "${1:-envs}" in
   headline)  # the two numbers that matter most, when little device time is left
-    stage 110 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none \
+    stage 80 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none \
       --steps 25 --repeats 2
-    stage 190 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
+    stage 160 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
       --method=scaffolder --size=large --train_ratio=16 --seeds=1 --chunks=2
     ;;
   priority)  # the most important numbers first, when only one machine session can be had
