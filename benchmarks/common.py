@@ -159,3 +159,13 @@ def time_random_rollout(env, steps: int, repeats: int) -> dict:
             "compile_and_first_run_s": compile_s,
             "unstable_episodes": int(state.info["unstable_count"].sum()),
             "finite": bool(jnp.isfinite(reward_sum))}
+
+
+def parse_with_dotted(parser, argv):
+    """``parser``'s own flags plus pass-through ``--dotted.key=value`` overrides for
+    experiments.run; anything else is a usage error (exit 2) naming it."""
+    args, extra = parser.parse_known_args(argv)
+    bad = [e for e in extra if not e.startswith("--") or "=" not in e]
+    if bad:
+        parser.error(f"unrecognised arguments {bad}; extra options must be --dotted.key=value")
+    return args, extra

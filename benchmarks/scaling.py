@@ -53,10 +53,7 @@ def parse(argv):
                         help="env steps per chunk (default: the run config's)")
     parser.add_argument("--configs", default="")
     parser.add_argument("--out", default="benchmarks/results")
-    args, extra = parser.parse_known_args(argv)
-    bad = [e for e in extra if not e.startswith("--") or "=" not in e]
-    if bad:
-        parser.error(f"unrecognised arguments {bad}; extra options must be --dotted.key=value")
+    args, extra = common.parse_with_dotted(parser, argv)
     try:
         args.seeds_per_device = [int(s) for s in args.seeds_per_device.split(",") if s.strip()]
     except ValueError:
