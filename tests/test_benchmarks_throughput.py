@@ -1,0 +1,28 @@
+"""CPU smoke test of benchmarks/throughput.py at the debug size: the record's fields and types."""
+
+import json
+
+from benchmarks import throughput
+
+FIELDS = {"date": str, "card": str, "env": str, "method": str, "size": str,
+          "train_ratio": float, "seeds": int, "num_envs": int, "env_steps_per_s": float,
+          "updates_per_s": float, "compile_s": float, "tflops": float, "command": str,
+          "git_sha": str}
+
+
+def test_throughput_writes_one_complete_record(tmp_path, capsys):
+    argv = ["--env=blind_nav", "--method=dreamerv3", "--configs=debug", "--chunks=1",
+            f"--out={tmp_path}"]
+    assert throughput.main(argv) == 0
+    (path,) = tmp_path.glob("*.jsonl")
+    (record,) = [json.loads(line) for line in path.read_text().splitlines()]
+    for name, kind in FIELDS.items():
+        assert isinstance(record[name], kind), (name, record[name])
+    assert "peak_mem_gb" in record   # None on CPU, a float on GPUs
+    assert (record["env"], record["method"], record["size"]) == ("blind_nav", "dreamerv3",
+                                                                 "debug")
+    assert record["card"] == "cpu" and record["seeds"] == 1 and record["num_envs"] == 2
+    # debug: ratio 32 and B*T = 4*8 = 32 -> exactly one update per env step, whatever the timing
+    assert abs(record["env_steps_per_s"] / record["updates_per_s"] - 1.0) < 1e-9
+    assert record["compile_s"] > 0 and record["tflops"] > 0 and record["update_gflop"] > 0
+    assert "| blind_nav | dreamerv3 | debug |" in capsys.readouterr().out
