@@ -14,7 +14,47 @@ stage() {  # stage SECONDS COMMAND...: run one measurement, never longer than SE
   echo "=== $* (limit ${limit}s)"
   timeout "$limit" "$@" 2>&1 | grep -v -i "warp"
 }
+learn_together() {  # learn_together SECONDS: the three blind_nav runs side by side on one card
+  local limit=$1 method
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false  # three processes share the card's memory
+  for method in scaffolder dreamerv3 dreamerv3_privileged; do
+    timeout "$limit" python3 -m experiments.run --env=blind_nav --method=$method --seeds=4 \
+      --steps=${LEARN_STEPS:-20000} --eval_every=${LEARN_EVAL:-5000} --logdir=/tmp/learn/$method \
+      > /tmp/learn-$method.log 2>&1 &
+  done
+  wait
+  unset XLA_PYTHON_CLIENT_PREALLOCATE
+  for method in scaffolder dreamerv3 dreamerv3_privileged; do
+    echo "=== learn $method"; grep -v -i warp /tmp/learn-$method.log | tail -n 8
+  done
+  tar -czf "$out/learn-blind_nav.tar.gz" --exclude='checkpoints' --exclude='videos' \
+    --exclude='events.*' -C /tmp learn
+}
 case "${1:-envs}" in
+  call1)  # first lent session: the issue-7 headline targets, then hand and arm env steps/s
+    stage 190 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
+      --method=scaffolder --size=large --train_ratio=16 --seeds=1 --chunks=2
+    stage 150 python3 -m benchmarks.throughput --out "$out" --env=blind_pick \
+      --method=scaffolder --size=small --train_ratio=512 --seeds=1 --chunks=2
+    stage 120 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none,20 \
+      --steps 25 --repeats 2
+    stage 95 python3 -m benchmarks.arm_env --out "$out" --envs 1024 --steps 25 --repeats 2 \
+      --variants cameras
+    ;;
+  call2)  # second: issue-4 learning runs, seed scaling, hand env counts, renderer
+    echo "=== learn (limit ${LEARN_LIMIT:-220}s)"; learn_together "${LEARN_LIMIT:-220}"
+    stage 200 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
+      --method=scaffolder,dreamerv3 --size=small --train_ratio=16 --seeds=1,8 --chunks=2
+    stage 90 python3 -m benchmarks.hand_env --out "$out" --envs 256,4096 --touch 92 \
+      --steps 25 --repeats 2
+    stage 50 python3 -m benchmarks.render_bench --out "$out" --envs 1024 --size 64 \
+      --repeats 10 --methods primitive,mjx --scenes blind_pick
+    ;;
+  call3)  # third: the host-loop reference and the RSSM latency floor
+    stage 150 python3 -m benchmarks.host_loop --out "$out" --env=blind_cube \
+      --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=30 --fused
+    stage 100 python3 -m benchmarks.rssm_step --out "$out"
+    ;;
   headline)  # the two numbers that matter most, when little device time is left
     stage 80 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none \
       --steps 25 --repeats 2
