@@ -68,17 +68,21 @@ def measure(env_name, method, size, seeds, precision, iters):
     update = jax.jit(jax.vmap(agent.update), donate_argnums=0)
     env_steps = jnp.zeros((seeds,), jnp.int32)
     start = time.perf_counter()
-    states, _ = jax.block_until_ready(update(states, batch, keys, env_steps))
+    update = update.lower(states, batch, keys, env_steps).compile()
     compile_s = time.perf_counter() - start
 
     def run(states):
         return update(states, batch, keys, env_steps)[0]
 
     times = []
-    for _ in range(iters):
-        begin = time.perf_counter()
-        states = jax.block_until_ready(run(states))
-        times.append(time.perf_counter() - begin)
+    with common.device_turn():
+        start = time.perf_counter()
+        states = jax.block_until_ready(run(states))  # warm-up
+        compile_s += time.perf_counter() - start
+        for _ in range(iters):
+            begin = time.perf_counter()
+            states = jax.block_until_ready(run(states))
+            times.append(time.perf_counter() - begin)
     update_s = statistics.median(times)
 
     num_envs = TASK_SETTINGS[env_name].num_envs if env_name in TASK_SETTINGS else 4

@@ -8,7 +8,9 @@ command and commit that produced it (``command_line``, ``git_sha``).
 
 from __future__ import annotations
 
+import contextlib
 import datetime
+import fcntl
 import json
 import os
 import pathlib
@@ -16,6 +18,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 
 import jax
 
@@ -121,6 +124,27 @@ def markdown_table(records: list[dict], columns: list[str]) -> str:
     return "\n".join(lines)
 
 
+@contextlib.contextmanager
+def device_turn():
+    """Hold the accelerator alone for a timed section; yields the seconds spent waiting.
+
+    Several benchmark processes may then share one lent machine: they compile side by side
+    (compilation is host work, and the machine has many cores) and take turns for the parts that
+    are timed, through an exclusive ``flock`` on the file ``$SCAFFOLDER_BENCH_LOCK``. Without
+    that variable this does nothing and waits 0 s."""
+    path = os.environ.get("SCAFFOLDER_BENCH_LOCK")
+    if not path:
+        yield 0.0
+        return
+    start = time.perf_counter()
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield time.perf_counter() - start
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def random_rollout_fn(env, steps: int):
     """jit of ``steps`` env steps with uniform random actions drawn inside one ``lax.scan``;
     ``rollout(state, key) -> (state, summed reward)``. ``env`` is batched (``wrap_for_training``)."""
@@ -140,8 +164,9 @@ def random_rollout_fn(env, steps: int):
 
 
 def time_random_rollout(env, steps: int, repeats: int) -> dict:
-    """Env steps/s of a batched env under random actions: compile + warm-up once, then the
-    fastest of ``repeats`` timed rollouts (each ending in ``block_until_ready``)."""
+    """Env steps/s of a batched env under random actions: compile (ahead of time, outside the
+    device turn), warm up once, then the fastest of ``repeats`` timed rollouts (each ending in
+    ``block_until_ready``)."""
     import time
 
     import jax.numpy as jnp
@@ -150,17 +175,18 @@ def time_random_rollout(env, steps: int, repeats: int) -> dict:
     # A jitted reset gives the state the exact dtypes the rollout returns (an eager one can
     # leave weak types), so the timed calls reuse the warm-up's executable.
     state = jax.block_until_ready(jax.jit(env.reset)(jax.random.key(0)))
-    rollout = random_rollout_fn(env, steps)
     start = time.perf_counter()
-    state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))  # compile + warm-up
+    rollout = random_rollout_fn(env, steps).lower(state, jax.random.key(1)).compile()
     compile_s = time.perf_counter() - start
     times = []
-    for repeat in range(repeats):
+    with device_turn():
         start = time.perf_counter()
-        state, reward_sum = jax.block_until_ready(rollout(state, jax.random.key(2 + repeat)))
-        times.append(time.perf_counter() - start)
-    if rollout._cache_size() != 1:
-        raise RuntimeError("the rollout was compiled more than once; timings are not clean")
+        state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))  # warm-up
+        compile_s += time.perf_counter() - start
+        for repeat in range(repeats):
+            start = time.perf_counter()
+            state, reward_sum = jax.block_until_ready(rollout(state, jax.random.key(2 + repeat)))
+            times.append(time.perf_counter() - start)
     return {"steps_per_s": num_envs * steps / min(times), "seconds": min(times),
             "compile_and_first_run_s": compile_s,
             "unstable_episodes": int(state.info["unstable_count"].sum()),

@@ -30,6 +30,11 @@ learn_together() {  # learn_together SECONDS: the three blind_nav runs side by s
   tar -czf "$out/learn-blind_nav.tar.gz" --exclude='checkpoints' --exclude='videos' \
     --exclude='events.*' -C /tmp learn
 }
+side_by_side() {  # side_by_side NAME SECONDS COMMAND...: start one measurement in the background
+  local name=$1 limit=$2; shift 2
+  echo "=== [$name] $* (limit ${limit}s)"
+  timeout "$limit" "$@" > "/tmp/logs/$name.log" 2>&1 &
+}
 case "${1:-envs}" in
   call1)  # first lent session: the issue-7 headline targets, then hand and arm env steps/s
     stage 190 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
@@ -40,6 +45,44 @@ case "${1:-envs}" in
       --steps 25 --repeats 2
     stage 95 python3 -m benchmarks.arm_env --out "$out" --envs 1024 --steps 25 --repeats 2 \
       --variants cameras
+    ;;
+  final)  # one lent session for everything: measurements compile side by side and take turns
+    # on the card for their timed parts (benchmarks.common.device_turn); then the three blind_nav
+    # learning runs share the card. Logs of each measurement: $out/logs.tar.gz.
+    mkdir -p /tmp/logs
+    export SCAFFOLDER_BENCH_LOCK=/tmp/bench.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
+    limit=${MEASURE_LIMIT:-320}
+    tp="python3 -m benchmarks.throughput --out $out"
+    side_by_side cube_large $limit $tp --env=blind_cube --method=scaffolder --size=large \
+      --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3
+    side_by_side pick_small $limit $tp --env=blind_pick --method=scaffolder --size=small \
+      --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2
+    for method in scaffolder dreamerv3; do
+      for seeds in 1 8; do
+        side_by_side seeds_${method}_$seeds $limit $tp --env=blind_cube --method=$method \
+          --size=small --train_ratio=16 --seeds=$seeds --num_envs=16 --chunk_steps=1024 --chunks=2
+      done
+    done
+    for size in small large; do
+      side_by_side update_$size $limit python3 -m benchmarks.agent_update --out "$out" \
+        --env=blind_cube --method=scaffolder,dreamerv3 --size=$size --iters=20
+    done
+    for touch in 92 none 20; do
+      side_by_side hand_$touch $limit python3 -m benchmarks.hand_env --out "$out" --envs 1024 \
+        --touch $touch --steps 25 --repeats 2
+    done
+    side_by_side hand_counts $limit python3 -m benchmarks.hand_env --out "$out" \
+      --envs 256,4096 --touch 92 --steps 25 --repeats 2
+    side_by_side render $limit python3 -m benchmarks.render_bench --out "$out" --envs 1024 \
+      --size 64 --repeats 10 --methods primitive,mjx --scenes blind_pick
+    side_by_side rssm $limit python3 -m benchmarks.rssm_step --out "$out" --sizes small,large
+    side_by_side host_loop $limit python3 -m benchmarks.host_loop --out "$out" --env=blind_cube \
+      --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused
+    wait
+    unset SCAFFOLDER_BENCH_LOCK
+    for log in /tmp/logs/*.log; do echo "=== $log"; grep -v -i warp "$log" | tail -n 4; done
+    echo "=== learn (limit ${LEARN_LIMIT:-230}s)"; learn_together "${LEARN_LIMIT:-230}"
+    tar -czf "$out/logs.tar.gz" -C /tmp logs $(cd /tmp && echo learn-*.log)
     ;;
   call2)  # second: issue-4 learning runs, seed scaling, hand env counts, renderer
     echo "=== learn (limit ${LEARN_LIMIT:-220}s)"; learn_together "${LEARN_LIMIT:-220}"

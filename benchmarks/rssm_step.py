@@ -131,12 +131,13 @@ def time_scan(fn, args: tuple, repeats: int) -> tuple[float, float]:
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
-    jax.block_until_ready(compiled(*args))
     times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+    with common.device_turn():
         jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            times.append(time.perf_counter() - start)
     return statistics.median(times), compile_s
 
 

@@ -92,26 +92,43 @@ def update_flops(setup, state) -> float:
     return count_flops(lambda s, b, k: setup.agent.update(s, b, k, 0), one.agent, batch, one.rng)
 
 
+def _progress(message: str) -> None:
+    """A line on stderr as each phase ends, so a run stopped at its time limit still says where
+    its time went."""
+    print(f"[throughput {time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
 def measure(setup, num_chunks: int) -> dict:
+    """Compile prefill and chunk ahead of time, then (in the device turn) prefill, one untimed
+    chunk and ``num_chunks`` timed ones. ``compile_s`` is the time to the end of the first chunk,
+    less any wait for the device turn."""
     from scaffolder_jax import loop
 
     start = time.perf_counter()
     state = loop.init_run_state(setup)
-    state = _block(loop.make_prefill(setup)(state))
-    chunk = loop.make_train_chunk(setup)
+    prefill = loop.make_prefill(setup).lower(state).compile()
+    chunk_fn = loop.make_train_chunk(setup)
     full = loop.full_chunk(setup)
-    state, _ = _block(chunk(state, full))
-    compile_s = time.perf_counter() - start
-
+    chunk = chunk_fn.lower(state, full).compile()
+    _progress(f"compiled prefill and chunk in {time.perf_counter() - start:.1f} s")
     seeds = len(setup.run.seeds)
-    iteration_flops = count_flops(chunk, state, np.int32(1))
-    one_update = update_flops(setup, state)
-    timed = time.perf_counter()
-    for _ in range(num_chunks):
-        state, outputs = chunk(state, full)
-    _block((state, outputs))
-    seconds = time.perf_counter() - timed
     schedule = setup.schedule
+    with common.device_turn() as waited:
+        state = _block(prefill(state))
+        state, _ = _block(chunk(state, full))
+        compile_s = time.perf_counter() - start - waited
+        _progress(f"first chunk done, time to first step {compile_s:.1f} s (waited {waited:.1f} s "
+                  f"for the device)")
+        timed = time.perf_counter()
+        for index in range(num_chunks):
+            state, outputs = chunk(state, full)
+            _block((state, outputs))
+            _progress(f"timed chunk {index + 1}/{num_chunks}: "
+                      f"{(index + 1) * schedule.chunk_updates * seeds / (time.perf_counter() - timed):.1f}"
+                      f" updates/s so far")
+        seconds = time.perf_counter() - timed
+    iteration_flops = count_flops(chunk_fn, state, np.int32(1))
+    one_update = update_flops(setup, state)
     env_steps = schedule.chunk_env_steps * seeds * num_chunks
     updates = schedule.chunk_updates * seeds * num_chunks
     flops = iteration_flops * schedule.iters_per_chunk * num_chunks

@@ -16,9 +16,11 @@ import pytest
 from mujoco import mjx
 
 from envs_mjx import make
+from envs_mjx.registry import default_config
 from envs_mjx.tasks import gripper
 from envs_mjx.tasks.blind_pick import GOAL, blind_pick_reward
-from envs_mjx.tasks.pick_place import WAYPOINT, pick_place_reward
+from envs_mjx.tasks.pick_place import (GOAL_ABOVE_BIN, PICK_PLACE_WRIST_CAMERA_HEIGHT,
+                                       WAYPOINT, pick_place_reward)
 
 # Steps per scripted episode; the controller succeeds by step ~23 (blind_pick) / ~39.
 STEPS = {False: 32, True: 48}
@@ -386,6 +388,67 @@ def test_occluded_front_camera_sees_the_bin_but_never_the_cube_on_the_table():
     # the unoccluded cameras do see the cube move
     side = np.asarray(images_fn(data)["camera_side"])
     assert np.any(side[0] != side[2])
+
+
+def grasp_fingers() -> float:
+    """Finger position at which both fingers' inner faces touch a cube centred between them."""
+    g = gripper.fetch_gripper()
+    return gripper.CUBE_HALF - (g.finger_body_y - g.finger_geom_y - g.finger_half[1])
+
+
+def c_carrying(env, grip, bin_dy) -> mjx.Data:
+    """An MJX state made by C mj_forward: the gripper (pointing down, as at reset) with its grip
+    site at ``grip`` and its fingers closed on the cube centred there (where the scripted
+    controller holds it), the bin shifted by ``bin_dy``; nothing is simulated."""
+    model, ids = env.scene.mj_model, env.scene.ids
+    data = c_start(model, ids, np.asarray(grip[:2]), bin_dy)
+    root = model.jnt_qposadr[model.joint("gripper").id]
+    data.qpos[root:root + 3] += np.asarray(grip) - gripper.GRIP_START
+    data.qpos[ids.cube_qpos:ids.cube_qpos + 3] = grip
+    data.qpos[list(ids.finger_qpos)] = grasp_fingers()
+    mujoco.mj_forward(model, data)
+    return mjx.put_data(model, data)
+
+
+def carry_grips(bin_dy):
+    """Two carry poses of the grip site: at the waypoint (8 cm short of the bin, carry height)
+    and releasing (the scripted controller's last target: the cube 5 mm above the bin)."""
+    goal = np.asarray(gripper.BIN_CENTER) + (0.0, bin_dy, GOAL_ABOVE_BIN)
+    return np.asarray(WAYPOINT), goal + (0.0, 0.0, 0.008)
+
+
+# Fraction of the wrist image that must show the bin while carrying. Measured at the default
+# 0.14 m mount: 0.11 at the waypoint and 0.16-0.19 releasing, for every bin offset; at 0.12 m the
+# waypoint view gives 0.07 and at 0.10 m the grasped cube fills the image (0). 0.08 (330 of 4096
+# pixels) is well clear of float round-off and still fails any mount at 0.12 m or lower.
+WRIST_BIN_FRACTION = 0.08
+
+
+def test_wrist_camera_shows_the_bin_while_carrying_the_cube():
+    """wrist_pick_place's target stream sees the scene only from the wrist (spec §5.9), so with
+    the cube grasped its wrist view must show the bin it is carried to; at the spec's 0.10 m
+    mount (kept by blind_pick) it does not, which is why the pick-and-place tasks deviate."""
+    assert default_config("blind_pick").wrist_camera_height == gripper.WRIST_CAMERA_HEIGHT
+    for name in ("wrist_pick_place", "occluded_pick_place"):
+        assert default_config(name).wrist_camera_height == PICK_PLACE_WRIST_CAMERA_HEIGHT
+    env, _ = _images_fn("wrist_pick_place")
+    spec_mount = make("wrist_pick_place", render_cameras=False,
+                      wrist_camera_height=gripper.WRIST_CAMERA_HEIGHT)
+    poses = [(grip, dy) for dy in (-gripper.BIN_RANGE, gripper.BIN_RANGE)
+             for grip in carry_grips(dy)]
+    states = [c_carrying(e, grip, dy) for e in (env, spec_mount) for grip, dy in poses]
+    # One compiled camera for both mounts: the camera's pose is read from the state, which
+    # mj_forward computed with each env's own model; geoms and rays are the same.
+    camera = env.cameras[gripper.WRIST_CAMERA]
+    geom_ids = np.asarray(jax.jit(jax.vmap(
+        lambda d: camera.hits(env.scene.mjx_model, d).geom_id))(_stack(states)))
+    model = env.scene.mj_model
+    bin_fraction = (geom_ids == model.geom("bin").id).mean(axis=(1, 2)).reshape(2, -1)
+    cube_fraction = (geom_ids == model.geom("cube").id).mean(axis=(1, 2)).reshape(2, -1)
+    assert np.all(bin_fraction[0] > WRIST_BIN_FRACTION), bin_fraction
+    assert np.all(cube_fraction[0] > 0.2)   # the grasped cube is in view too
+    np.testing.assert_array_equal(bin_fraction[1], 0.0)    # the spec's mount: no bin ...
+    np.testing.assert_array_equal(cube_fraction[1], 1.0)   # ... only the cube
 
 
 def test_render_gives_overview_frames_for_any_batch():

@@ -69,7 +69,10 @@ BIN_RANGE = 0.05                  # bin y offset U(-0.05, 0.05)
 # Decision (spec §5.1): the wrist camera sits this far above the fingertip midpoint, looking
 # down. With 7.7 cm fingers it is then 2.3 cm above the fingers' upper ends: open fingers are out
 # of view (the table between them is seen), closed fingers fill the view but for the gap between
-# them, and a grasped cube fills it completely. Config.wrist_camera_height changes it.
+# them, and a grasped cube fills it completely. blind_pick keeps it: its wrist camera is
+# privileged and is meant to see between the fingers. The pick-and-place tasks mount it higher
+# (pick_place.PICK_PLACE_WRIST_CAMERA_HEIGHT), because their wrist view must show the bin while
+# the cube is carried. Config.wrist_camera_height changes it per task.
 WRIST_CAMERA_HEIGHT = 0.10
 
 COLORS = {

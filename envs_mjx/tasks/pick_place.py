@@ -23,6 +23,25 @@ SUCCESS_REWARD = 300.0
 MID_SCALE, BIN_SCALE = 3.0, 4.0
 METRICS = ("success", "reach", "mid", "bin", "grasped", "latch", "goal_distance")
 
+# Deviation (issue 6): the spec mounts the wrist camera "as in blind_pick", 0.10 m above the
+# fingertips (gripper.WRIST_CAMERA_HEIGHT). There a grasped cube fills the whole 64x64 image, so
+# wrist_pick_place, whose target stream sees the scene only from the wrist (§5.9), could never
+# see the bin while carrying. Fractions of the wrist image (bin / cube / fingers; the rest is
+# table, wall and floor), on the scripted controller's states of tests/test_arm.py:
+#   mount height (m)                   0.10      0.12        0.14        0.18        0.22
+#   carrying, at the waypoint (z 0.60) 0 / 1 / 0 .07/.60/.12 .11/.38/.18 .13/.19/.14 .14/.12/.07
+#   carrying, straight over the bin    0 / 1 / 0 0  /.60/.12 0  /.38/.18 .02/.19/.14 .03/.12/.07
+#   releasing, cube 4 mm above the bin 0 / 1 / 0 .15/.60/.12 .19/.38/.18 .15/.19/.14 .12/.11/.07
+#   open at reset, cube under the grip   .14       .10         .08         .06         .05
+#   open at reset, farthest reset cube   .004      .02         .03         .04         .04
+# (cube fraction only in the last two rows; 0.26 m: .13, .05, .08 bin, .04 cube at reset; bin
+# offsets -5, 0, +5 cm agree to 0.02.) 0.14 is the lowest height at which the bin fills
+# >= 10% of the image on the way to it and while releasing, and the cube stays visible before
+# the grasp. Straight over the bin no height helps much: the 10 cm bin lies 7 cm below the 5 cm
+# cube's underside, which hides it up to 0.16 m and leaves a <= 5% rim above that; 1-3 cm off
+# centre the bin shows again (1-9% at 0.14), so the view still tells when the cube is centred.
+PICK_PLACE_WRIST_CAMERA_HEIGHT = 0.14
+
 
 def pick_place_reward(eef: jax.Array, obj: jax.Array, touching: jax.Array, goal: jax.Array,
                       latch: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, dict]:
@@ -90,7 +109,7 @@ class WristPickPlace(PickPlace):
         episode_length: int = 100     # 4 s at 25 Hz
         image_size: int = 64
         render_cameras: bool = True   # False: zero images, no rendering (tests/debugging only)
-        wrist_camera_height: float = gripper.WRIST_CAMERA_HEIGHT   # m above the fingertips
+        wrist_camera_height: float = PICK_PLACE_WRIST_CAMERA_HEIGHT   # m above the fingertips
 
     def camera_streams(self):
         return (gripper.WRIST_CAMERA,), ("camera_behind", "camera_side")
@@ -105,7 +124,7 @@ class OccludedPickPlace(PickPlace):
         episode_length: int = 100     # 4 s at 25 Hz
         image_size: int = 64
         render_cameras: bool = True   # False: zero images, no rendering (tests/debugging only)
-        wrist_camera_height: float = gripper.WRIST_CAMERA_HEIGHT   # m above the fingertips
+        wrist_camera_height: float = PICK_PLACE_WRIST_CAMERA_HEIGHT   # m above the fingertips
         privileged_side_camera: bool = True   # False: only the wrist camera is privileged, as
                                               # in the reference env (the paper adds the side)
 
