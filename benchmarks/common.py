@@ -124,6 +124,31 @@ def markdown_table(records: list[dict], columns: list[str]) -> str:
     return "\n".join(lines)
 
 
+_arrived_at_barrier = False
+
+
+def _wait_for_everyone_compiled(timeout_s: float = 900.0) -> None:
+    """With ``SCAFFOLDER_BENCH_BARRIER=DIR:N``, the first timed section of each process waits
+    until N processes have reached theirs. Timing while others still compile is not clean: their
+    compilers take the host's cores (slowing kernel launches, which latency-bound steps feel) and
+    their autotuning runs kernels on the card. A 2026-12-13 H100 run without the barrier timed the
+    hand at 3,400 env steps/s against 8,100 alone."""
+    global _arrived_at_barrier
+    spec = os.environ.get("SCAFFOLDER_BENCH_BARRIER")
+    if not spec or _arrived_at_barrier:
+        return
+    folder, _, count = spec.rpartition(":")
+    if not folder or not count.isdigit():
+        raise ValueError(f"SCAFFOLDER_BENCH_BARRIER must be DIR:N (N processes), got {spec!r}")
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / str(os.getpid())).touch()
+    _arrived_at_barrier = True
+    deadline = time.monotonic() + timeout_s
+    while len(list(folder.iterdir())) < int(count) and time.monotonic() < deadline:
+        time.sleep(0.2)
+
+
 @contextlib.contextmanager
 def device_turn():
     """Hold the accelerator alone for a timed section; yields the seconds spent waiting.
@@ -137,6 +162,7 @@ def device_turn():
         yield 0.0
         return
     start = time.perf_counter()
+    _wait_for_everyone_compiled()
     with open(path, "a") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         try:
