@@ -5,6 +5,8 @@
 #   bash benchmarks/gpu_suite.sh envs        # env steps/s (hand, arm), renderer frames/s
 #   bash benchmarks/gpu_suite.sh train       # fused-loop throughput targets (issue 7)
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
+#   bash benchmarks/gpu_suite.sh train_side|envs_side|learn_side
+#       # the plan for three calls: side by side behind a compile barrier (see `together`)
 set -u
 out=${OUT:-benchmarks/results}
 mkdir -p "$out"
@@ -35,16 +37,44 @@ side_by_side() {  # side_by_side NAME SECONDS COMMAND...: start one measurement 
   echo "=== [$name] $* (limit ${limit}s)"
   timeout "$limit" "$@" > "/tmp/logs/$name.log" 2>&1 &
 }
+together() {  # together SECONDS "NAME|COMMAND" ...: side by side behind one compile barrier
+  local limit=$1 item; shift
+  mkdir -p /tmp/logs
+  export SCAFFOLDER_BENCH_LOCK=/tmp/bench.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
+  export SCAFFOLDER_BENCH_BARRIER=/tmp/barrier-$$:$#
+  for item in "$@"; do side_by_side "${item%%|*}" "$limit" ${item#*|}; done
+  wait
+  unset SCAFFOLDER_BENCH_LOCK SCAFFOLDER_BENCH_BARRIER XLA_PYTHON_CLIENT_PREALLOCATE
+  for item in "$@"; do
+    echo "=== ${item%%|*}"; grep -v -i -e warp -e cuda_timer "/tmp/logs/${item%%|*}.log" | tail -n 6
+  done
+  tar -czf "$out/logs.tar.gz" -C /tmp logs
+}
+tp="python3 -m benchmarks.throughput --out $out"
 case "${1:-envs}" in
-  call1)  # first lent session: the issue-7 headline targets, then hand and arm env steps/s
-    stage 190 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
-      --method=scaffolder --size=large --train_ratio=16 --seeds=1 --chunks=2
-    stage 150 python3 -m benchmarks.throughput --out "$out" --env=blind_pick \
-      --method=scaffolder --size=small --train_ratio=512 --seeds=1 --chunks=2
-    stage 120 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none,20 \
-      --steps 25 --repeats 2
-    stage 95 python3 -m benchmarks.arm_env --out "$out" --envs 1024 --steps 25 --repeats 2 \
-      --variants cameras
+  # The next lent session, three calls. Each starts its measurements side by side: they compile
+  # in parallel, wait at a barrier until every one has compiled (clean timings: no compiler
+  # competes with a timed part), then take turns on the card.
+  train_side)  # issue 7: the throughput targets
+    together 560 \
+      "cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
+      "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2" \
+      "seeds_1|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
+      "seeds_8|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=8 --num_envs=16 --chunk_steps=1024 --chunks=2" \
+      "dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2"
+    ;;
+  envs_side)  # issues 5 and 7: the touch rule, env counts, the host loop, isolated updates
+    together 560 \
+      "hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2" \
+      "hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2" \
+      "hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2" \
+      "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
+      "update_small|python3 -m benchmarks.agent_update --out $out --env=blind_cube --method=scaffolder,dreamerv3 --size=small --iters=20" \
+      "host_loop|python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
+    ;;
+  learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs)
+    export LEARN_STEPS=${LEARN_STEPS:-10000}
+    echo "=== learn (limit ${LEARN_LIMIT:-540}s)"; learn_together "${LEARN_LIMIT:-540}"
     ;;
   final)  # one lent session for everything: measurements compile side by side and take turns
     # on the card for their timed parts (benchmarks.common.device_turn); then the three blind_nav
@@ -83,20 +113,6 @@ case "${1:-envs}" in
     for log in /tmp/logs/*.log; do echo "=== $log"; grep -v -i warp "$log" | tail -n 4; done
     echo "=== learn (limit ${LEARN_LIMIT:-230}s)"; learn_together "${LEARN_LIMIT:-230}"
     tar -czf "$out/logs.tar.gz" -C /tmp logs $(cd /tmp && echo learn-*.log)
-    ;;
-  call2)  # second: issue-4 learning runs, seed scaling, hand env counts, renderer
-    echo "=== learn (limit ${LEARN_LIMIT:-220}s)"; learn_together "${LEARN_LIMIT:-220}"
-    stage 200 python3 -m benchmarks.throughput --out "$out" --env=blind_cube \
-      --method=scaffolder,dreamerv3 --size=small --train_ratio=16 --seeds=1,8 --chunks=2
-    stage 90 python3 -m benchmarks.hand_env --out "$out" --envs 256,4096 --touch 92 \
-      --steps 25 --repeats 2
-    stage 50 python3 -m benchmarks.render_bench --out "$out" --envs 1024 --size 64 \
-      --repeats 10 --methods primitive,mjx --scenes blind_pick
-    ;;
-  call3)  # third: the host-loop reference and the RSSM latency floor
-    stage 150 python3 -m benchmarks.host_loop --out "$out" --env=blind_cube \
-      --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=30 --fused
-    stage 100 python3 -m benchmarks.rssm_step --out "$out"
     ;;
   headline)  # the two numbers that matter most, when little device time is left
     stage 80 python3 -m benchmarks.hand_env --out "$out" --envs 1024 --touch 92,none \

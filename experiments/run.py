@@ -319,6 +319,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--logdir", help="output folder (default logs/<env>/<method>-<size>); "
                                          "rerunning with the same one resumes")
     parser.add_argument("--configs", default="", help="comma-separated config blocks")
+    parser.add_argument("--compile_cache", default=None, metavar="DIR",
+                        help="persistent XLA compilation cache, so a resumed or repeated run "
+                             "skips compiling (default $SCAFFOLDER_CACHE/xla, i.e. "
+                             "~/.cache/scaffolder_jax/xla; 'none' turns it off; a cache already "
+                             "set through JAX_COMPILATION_CACHE_DIR is left alone)")
     return parser
 
 
@@ -355,11 +360,35 @@ def build(experiment: Experiment):
                            experiment.agent.batch_length)
 
 
+def compile_cache_dir(flag: str | None, environ, already_set: str | None) -> pathlib.Path | None:
+    """Where the persistent compilation cache goes, or None for no (new) cache.
+
+    A cache configured before this process parsed its flags (JAX_COMPILATION_CACHE_DIR, a test
+    harness) wins; ``--compile_cache=none`` turns it off; the default sits beside the hand
+    tasks' reset banks under ``$SCAFFOLDER_CACHE``. Compiling the training chunk takes minutes
+    on a GPU, so a killed run's resume would otherwise pay that again."""
+    if already_set or environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return None
+    if flag is not None and flag.lower() == "none":
+        return None
+    root = environ.get("SCAFFOLDER_CACHE", "~/.cache/scaffolder_jax")
+    return pathlib.Path(flag if flag else pathlib.Path(root) / "xla").expanduser()
+
+
 def main(argv: list[str] | None = None) -> int:
+    import os
+
+    import jax
+
     from scaffolder_jax import distributed
 
     distributed.initialize()  # several hosts: join them before anything touches a device
-    experiment = parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else argv
+    experiment = parse_args(argv)
+    cache = compile_cache_dir(build_parser().parse_known_args(argv)[0].compile_cache, os.environ,
+                              jax.config.jax_compilation_cache_dir)
+    if cache is not None:
+        jax.config.update("jax_compilation_cache_dir", str(cache))
     logdir = pathlib.Path(experiment.logdir)
     try:
         check_resume_config(logdir, experiment)

@@ -118,3 +118,15 @@ def test_resume_refuses_a_budget_change_that_would_resize_the_replay(tmp_path):
     (tmp_path / "config.yaml").write_text(
         yaml.safe_dump(cli.to_plain(cli.parse_args(base + ["--steps=3000"]))))
     cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=9000"]))
+
+
+def test_compile_cache_directory_choice(tmp_path):
+    from experiments.run import compile_cache_dir
+
+    root = {"SCAFFOLDER_CACHE": str(tmp_path)}
+    assert compile_cache_dir(None, root, None) == tmp_path / "xla"
+    assert compile_cache_dir(str(tmp_path / "mine"), root, None) == tmp_path / "mine"
+    assert compile_cache_dir("none", root, None) is None
+    # A cache the harness or the user set up before the flags were read is left alone.
+    assert compile_cache_dir(None, root, "/elsewhere") is None
+    assert compile_cache_dir(None, {**root, "JAX_COMPILATION_CACHE_DIR": "/x"}, None) is None
