@@ -40,6 +40,7 @@ Timing chunks without the CLI (benchmarks)::
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import fractions
 import functools
@@ -602,23 +603,33 @@ class Compiled:
     seconds: dict
 
 
+def _timed_compile(lowered) -> tuple[Any, float]:
+    start = time.perf_counter()
+    compiled = lowered.compile()
+    return compiled, time.perf_counter() - start
+
+
 def compile_run(setup: Setup, abstract_state: RunState) -> Compiled:
-    """Compile prefill, chunk and evaluation ahead of time (timed separately from training)."""
-    seconds = {}
+    """Compile prefill, chunk and evaluation ahead of time (timed separately from training).
+
+    Tracing needs the interpreter, so the three are lowered one after another; XLA compiles
+    without holding it, so they compile in parallel threads and the time to the first chunk is
+    the longest compile rather than the sum (on a 2-core CPU: 43 s -> 35 s for blind_nav debug).
+    ``seconds`` holds each compile's own duration (they overlap) and ``wall``, the time taken."""
     start = time.perf_counter()
     iters = jax.ShapeDtypeStruct((), jnp.int32)
-    chunk = make_train_chunk(setup).lower(abstract_state, iters).compile()
-    seconds["chunk"] = time.perf_counter() - start
-    start = time.perf_counter()
-    prefill = make_prefill(setup).lower(abstract_state).compile()
-    seconds["prefill"] = time.perf_counter() - start
-    start = time.perf_counter()
     keys = jax.ShapeDtypeStruct((len(setup.run.seeds), 2), jnp.uint32)
     step = jax.ShapeDtypeStruct((), jnp.int32)
-    evaluate = make_evaluate(setup).lower(abstract_state.agent, keys, step).compile()
-    seconds["evaluate"] = time.perf_counter() - start
+    lowered = {"chunk": make_train_chunk(setup).lower(abstract_state, iters),
+               "prefill": make_prefill(setup).lower(abstract_state),
+               "evaluate": make_evaluate(setup).lower(abstract_state.agent, keys, step)}
+    with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+        results = dict(zip(lowered, pool.map(_timed_compile, lowered.values())))
+    seconds = {name: took for name, (_, took) in results.items()}
+    seconds["wall"] = time.perf_counter() - start
     render = make_render(setup) if should_record(setup) else None
-    return Compiled(prefill, chunk, evaluate, render, seconds)
+    return Compiled(results["prefill"][0], results["chunk"][0], results["evaluate"][0], render,
+                    seconds)
 
 
 def host_counters(state: RunState) -> dict:
