@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import sys
 import time
 
@@ -106,11 +107,11 @@ def measure(setup, num_chunks: int) -> dict:
 
     start = time.perf_counter()
     state = loop.init_run_state(setup)
-    prefill = loop.make_prefill(setup).lower(state).compile()
+    compiled = loop.compile_run(setup, state)  # as experiments.run does: evaluation included
+    prefill, chunk = compiled.prefill, compiled.chunk
     chunk_fn = loop.make_train_chunk(setup)
     full = loop.full_chunk(setup)
-    chunk = chunk_fn.lower(state, full).compile()
-    _progress(f"compiled prefill and chunk in {time.perf_counter() - start:.1f} s")
+    _progress("compiled " + ", ".join(f"{k} {v:.1f} s" for k, v in compiled.seconds.items()))
     seeds = len(setup.run.seeds)
     schedule = setup.schedule
     with common.device_turn() as waited:
@@ -133,7 +134,8 @@ def measure(setup, num_chunks: int) -> dict:
     updates = schedule.chunk_updates * seeds * num_chunks
     flops = iteration_flops * schedule.iters_per_chunk * num_chunks
     return {"env_steps_per_s": env_steps / seconds, "updates_per_s": updates / seconds,
-            "compile_s": compile_s, "peak_mem_gb": common.peak_memory_gb(),
+            "compile_s": compile_s, "compile_parts_s": compiled.seconds,
+            "peak_mem_gb": common.peak_memory_gb(),
             "tflops": flops / seconds / 1e12, "update_gflop": one_update / 1e9,
             "chunk_env_steps": schedule.chunk_env_steps, "chunk_updates": schedule.chunk_updates,
             "timed_s": seconds}
@@ -158,7 +160,8 @@ def main(argv=None) -> int:
             "train_ratio": float(setup.run.train_ratio), "seeds": len(setup.run.seeds),
             "num_envs": setup.run.num_envs, **result,
             "command": common.command_line(), "git_sha": common.git_sha(),
-            "bench": "throughput", "configs": args.configs, "overrides": list(extra)}
+            "bench": "throughput", "configs": args.configs, "overrides": list(extra),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
         common.append_record(record, common.results_path(args.out))
         records.append(record)
         print(common.markdown_table([record], COLUMNS), flush=True)

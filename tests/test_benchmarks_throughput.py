@@ -7,7 +7,7 @@ from benchmarks import throughput
 FIELDS = {"date": str, "card": str, "env": str, "method": str, "size": str,
           "train_ratio": float, "seeds": int, "num_envs": int, "env_steps_per_s": float,
           "updates_per_s": float, "compile_s": float, "tflops": float, "command": str,
-          "git_sha": str}
+          "git_sha": str, "xla_flags": str, "compile_parts_s": dict}
 
 
 def test_throughput_writes_one_complete_record(tmp_path, capsys):
@@ -25,4 +25,10 @@ def test_throughput_writes_one_complete_record(tmp_path, capsys):
     # debug: ratio 32 and B*T = 4*8 = 32 -> exactly one update per env step, whatever the timing
     assert abs(record["env_steps_per_s"] / record["updates_per_s"] - 1.0) < 1e-9
     assert record["compile_s"] > 0 and record["tflops"] > 0 and record["update_gflop"] > 0
+    # The chunk, prefill and evaluation compile in parallel: the wall time is at least the
+    # longest of them and is part of the time to the first step.
+    parts = record["compile_parts_s"]
+    assert set(parts) == {"chunk", "prefill", "evaluate", "wall"}
+    assert parts["wall"] >= max(parts["chunk"], parts["prefill"], parts["evaluate"])
+    assert record["compile_s"] >= parts["wall"]
     assert "| blind_nav | dreamerv3 | debug |" in capsys.readouterr().out
