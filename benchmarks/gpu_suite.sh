@@ -61,7 +61,8 @@ case "${1:-envs}" in
       "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2" \
       "seeds_1|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
       "seeds_8|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=8 --num_envs=16 --chunk_steps=1024 --chunks=2" \
-      "dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2"
+      "dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
+      "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3"
     ;;
   envs_side)  # issues 5 and 7: the touch rule, env counts, the host loop, isolated updates
     together 560 \
