@@ -50,6 +50,11 @@ BLOCKS: dict[str, dict[str, Any]] = {
         "agent.batch_size": 4, "agent.batch_length": 8, "agent.imag_horizon": 4,
         "agent.precision": "float32",
     },
+    # Many parallel envs at the same train ratio: fewer sequential env steps per update. The
+    # spec's 4 envs leave the MJX tasks bound by env latency on a GPU (each batched step is 20
+    # sequential physics substeps; an H100 ran the hand at 1024 envs in 126 ms a batched step,
+    # 8,124 env steps/s), so that run would be no faster than the paper's 4 CPU envs.
+    "wide": {"run.num_envs": 256},
 }
 # Fields that may change between the original command and a resume of it.
 RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.eval_every", "run.video",

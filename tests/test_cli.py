@@ -130,3 +130,12 @@ def test_compile_cache_directory_choice(tmp_path):
     # A cache the harness or the user set up before the flags were read is left alone.
     assert compile_cache_dir(None, root, "/elsewhere") is None
     assert compile_cache_dir(None, {**root, "JAX_COMPILATION_CACHE_DIR": "/x"}, None) is None
+
+
+def test_wide_block_raises_the_env_count_and_keeps_the_train_ratio():
+    from experiments.run import parse_args
+
+    plain = parse_args(["--env=blind_cube"])
+    wide = parse_args(["--env=blind_cube", "--configs=wide"])
+    assert (plain.run.num_envs, wide.run.num_envs) == (4, 256)
+    assert wide.run.train_ratio == plain.run.train_ratio == 16
