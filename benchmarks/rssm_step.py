@@ -1,7 +1,8 @@
 """The latency floor of one update: the time of one RSSM ``obs_step`` and one ``img_step``.
 
     python -m benchmarks.rssm_step [--sizes debug,xsmall,small,medium,large,xlarge]
-        [--methods scaffolder,dreamerv3] [--repeats 20] [--precision bfloat16] [--out DIR]
+        [--methods scaffolder,dreamerv3] [--unroll 1,2,4,8] [--repeats 20]
+        [--precision bfloat16] [--out DIR]
 
 One update is sequential in time however wide the card is: the world-model loss observes T steps
 (``rssm.observe``, a scan over the batch length), and every imagination rollout scans H steps.
@@ -24,18 +25,25 @@ actions, and embeddings for obs_step). Each scan is AOT-compiled, run once, then
 time. Actions come in as inputs, so the actor MLP between imagined steps is not part of the
 floor.
 
+``--unroll`` (a comma list, default 1) repeats every measurement per ``lax.scan`` unroll factor
+(both scans unroll k steps per loop iteration: the agent's ``rssm.unroll`` and ``imag_unroll``).
+On a GPU each scan iteration costs loop overhead on top of its small kernels, so the floor per
+unroll factor shows how much of the step time that overhead is; compile time grows with k.
+
 Rollouts per update: 2 for presets with pi+ (scaffolder: pi+ in the scaffolded WM and NLI for
 pi-), else 1 (dreamerv3). NLI's two GRU steps per imagined step (scaffolded prior, target
 posterior) are independent and count once; the embed head and the target posterior that follow
 the scaffolded step are not included, so the floor stays a lower bound. Scaffolder's observe
 scans both world models jointly, also counted once.
 
-Records (one per size and method, ``"bench": "rssm_step"``) go to ``<out>/<date>-<card>.jsonl``.
+Records (one per size, unroll factor and method, ``"bench": "rssm_step"``) go to
+``<out>/<date>-<card>.jsonl``.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import sys
 import time
@@ -50,7 +58,7 @@ from scaffolder_jax.world_model import compute_dtype
 
 f32 = jnp.float32
 DEFAULT_ACTION_SIZE = 20   # the Shadow Hand's actuators (blind_cube, blind_pen)
-TABLE_COLUMNS = ["size", "method", "obs_step_us", "obs_step_fwdbwd_us", "img_step_us",
+TABLE_COLUMNS = ["size", "unroll", "method", "obs_step_us", "obs_step_fwdbwd_us", "img_step_us",
                  "img_step_fwdbwd_us", "sequential_steps_per_update", "floor_update_ms",
                  "floor_updates_per_s"]
 
@@ -94,25 +102,25 @@ def step_inputs(rssm: rssm_lib.RSSM, key, steps: int, batch: int, action_size: i
     return floats, rest
 
 
-def obs_scan(rssm: rssm_lib.RSSM):
+def obs_scan(rssm: rssm_lib.RSSM, unroll: int = 1):
     def run(params, start, floats, rest):
         def step(state, x):
             post, prior_logit = rssm_lib.obs_step(rssm, params, state, x["action"], x["embed"],
                                                   x["is_first"], x["noise"])
             return post, (post, prior_logit)
 
-        return jax.lax.scan(step, start, {**floats, **rest})
+        return jax.lax.scan(step, start, {**floats, **rest}, unroll=unroll)
 
     return run
 
 
-def img_scan(rssm: rssm_lib.RSSM):
+def img_scan(rssm: rssm_lib.RSSM, unroll: int = 1):
     def run(params, start, floats, rest):
         def step(state, x):
             state = rssm_lib.img_step(rssm, params, state, x["action"], x["noise"])
             return state, state
 
-        return jax.lax.scan(step, start, {**floats, **rest})
+        return jax.lax.scan(step, start, {**floats, **rest}, unroll=unroll)
 
     return run
 
@@ -142,13 +150,14 @@ def time_scan(fn, args: tuple, repeats: int) -> tuple[float, float]:
 
 
 def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: int,
-                 repeats: int) -> dict:
-    """Per-step microseconds of obs_step (batch B, T steps) and img_step (B*T, H steps)."""
+                 repeats: int, unroll: int = 1) -> dict:
+    """Per-step microseconds of obs_step (batch B, T steps) and img_step (B*T, H steps), both
+    scans unrolling ``unroll`` steps per loop iteration."""
     rssm = make_rssm(config)
     params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), action_size, embed_size)
     batch, length, horizon = config.batch_size, config.batch_length, config.imag_horizon
-    cases = {"obs": (obs_scan(rssm), batch, length, embed_size),
-             "img": (img_scan(rssm), batch * length, horizon, None)}
+    cases = {"obs": (obs_scan(rssm, unroll), batch, length, embed_size),
+             "img": (img_scan(rssm, unroll), batch * length, horizon, None)}
     result, compile_s = {}, 0.0
     for name, (run, width, steps, embed) in cases.items():
         floats, rest = step_inputs(rssm, jax.random.PRNGKey(1), steps, width, action_size, embed)
@@ -178,6 +187,18 @@ def floor(config: config_lib.AgentConfig, times: dict) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
+def _unrolls(text: str, parser) -> list[int]:
+    """``--unroll`` as distinct integers >= 1, in the order given."""
+    items = [item for item in text.replace(" ", ",").split(",") if item]
+    try:
+        unrolls = [int(item) for item in items]
+    except ValueError:
+        unrolls = []
+    if not unrolls or min(unrolls) < 1 or len(set(unrolls)) != len(unrolls):
+        parser.error(f"--unroll: need a comma list of distinct integers >= 1, got {text!r}")
+    return unrolls
+
+
 def _choices(text: str, valid, what: str, parser) -> list[str]:
     chosen = [item for item in text.replace(" ", ",").split(",") if item]
     unknown = [item for item in chosen if item not in valid]
@@ -193,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"comma list of {', '.join(config_lib.SIZES)}")
     parser.add_argument("--methods", default="scaffolder,dreamerv3",
                         help="presets whose floor to report (the RSSM timings are shared)")
+    parser.add_argument("--unroll", default="1",
+                        help="comma list of lax.scan unroll factors to time (both scans)")
     parser.add_argument("--precision", choices=["bfloat16", "float32"],
                         help="default: as configured (bfloat16)")
     parser.add_argument("--action_size", type=int, default=DEFAULT_ACTION_SIZE)
@@ -208,19 +231,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     sizes = _choices(args.sizes, list(config_lib.SIZES), "sizes", parser)
     methods = _choices(args.methods, list(config_lib.METHODS), "methods", parser)
+    unrolls = _unrolls(args.unroll, parser)
     if args.repeats < 1 or args.action_size < 1 or (args.embed_size or 1) < 1:
         parser.error("--repeats, --action_size and --embed_size must be >= 1")
     path, records = common.results_path(args.out), []
     command = common.command_line(argv, "benchmarks.rssm_step")
-    for size in sizes:
+    for size, unroll in itertools.product(sizes, unrolls):
         config = agent_config(size, methods[0], args.precision)
         embed_size = args.embed_size or config.encoder.mlp_units
-        times = measure_size(config, args.action_size, embed_size, args.repeats)
+        times = measure_size(config, args.action_size, embed_size, args.repeats, unroll)
         r = config.rssm
         for method in methods:
             method_config = agent_config(size, method, args.precision)
             record = {"date": common.utc_date(), "card": common.card_name(),
-                      "bench": "rssm_step", "size": size, "method": method,
+                      "bench": "rssm_step", "size": size, "method": method, "unroll": unroll,
                       "precision": config.precision, "deter": r.deter, "units": r.units,
                       "stoch": r.stoch, "classes": r.classes, "action_size": args.action_size,
                       "embed_size": embed_size, **times, **floor(method_config, times),
@@ -228,8 +252,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                       "command": command, "git_sha": common.git_sha()}
             common.append_record(record, path)
             records.append(record)
-        print(f"{size}: obs_step {times['obs_step_fwdbwd_us']:.1f} us, img_step "
-              f"{times['img_step_fwdbwd_us']:.1f} us (fwd+bwd)", file=sys.stderr, flush=True)
+        print(f"{size} (unroll {unroll}): obs_step {times['obs_step_fwdbwd_us']:.1f} us, "
+              f"img_step {times['img_step_fwdbwd_us']:.1f} us (fwd+bwd)", file=sys.stderr,
+              flush=True)
     print(common.markdown_table(records, TABLE_COLUMNS))
     print(f"records appended to {path}")
     return records

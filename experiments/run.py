@@ -59,7 +59,9 @@ BLOCKS: dict[str, dict[str, Any]] = {
 # Fields that may change between the original command and a resume of it.
 RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.eval_every", "run.video",
                      "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
-                     "run.devices", "run.env_devices", "agent.budget", "logdir")
+                     "run.devices", "run.env_devices", "agent.budget", "logdir",
+                     # scan unrolling changes how an update compiles, not what it computes
+                     "agent.rssm.unroll", "agent.imag_unroll")
 
 
 class UsageError(Exception):
@@ -170,8 +172,11 @@ def apply_dotted(tree, dotted: str, value):
             value = parse_typed(value, hint)
         except (ValueError, TypeError) as error:
             raise UsageError(f"override --{dotted}={value}: {error}") from None
-    for parent, name in zip(reversed(nodes), reversed(path)):
-        value = dataclasses.replace(parent, **{name: value})
+    try:
+        for parent, name in zip(reversed(nodes), reversed(path)):
+            value = dataclasses.replace(parent, **{name: value})
+    except ValueError as error:  # a config's own validation (e.g. unroll >= 1)
+        raise UsageError(f"override --{dotted}: {error}") from None
     return value
 
 

@@ -122,10 +122,12 @@ class Critic:
 # --------------------------------------------------------------------------------------------
 
 
-def lambda_returns(rewards, values, conts, discount: float, lam: float):
+def lambda_returns(rewards, values, conts, discount: float, lam: float, unroll: int = 1):
     """R_H = v_H; R_t = r_{t+1} + γ c_{t+1} [(1 − λ) v_{t+1} + λ R_{t+1}] for t = H−1 … 0.
 
     rewards: (H, ...) = r_1 … r_H; values, conts: (H + 1, ...). Returns R_0 … R_{H−1}.
+    ``unroll``: steps per scan iteration (config.AgentConfig.imag_unroll; a GPU pays loop
+    overhead per iteration of this otherwise tiny scan).
     """
     disc = conts[1:] * discount
     interm = rewards + disc * values[1:] * (1.0 - lam)
@@ -135,7 +137,7 @@ def lambda_returns(rewards, values, conts, discount: float, lam: float):
         ret = interm_t + disc_t * lam * following
         return ret, ret
 
-    _, returns = jax.lax.scan(step, values[-1], (interm, disc), reverse=True)
+    _, returns = jax.lax.scan(step, values[-1], (interm, disc), reverse=True, unroll=unroll)
     return returns
 
 
@@ -158,7 +160,7 @@ def actor_loss(actor: Actor, config: AgentConfig, traj: dict, actor_dist: dict, 
     Returns (loss, (returns, new retnorm stats, metrics)).
     """
     returns = lambda_returns(rewards, values, traj["cont"], config.discount,
-                             config.return_lambda)
+                             config.return_lambda, config.imag_unroll)
     rn = config.retnorm
     retnorm = dists.retnorm_update(retnorm, returns, rn.decay, rn.perclo, rn.perchi)
     scale = dists.retnorm_scale(retnorm, rn.max)

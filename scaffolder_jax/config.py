@@ -18,6 +18,19 @@ from typing import Any
 # --------------------------------------------------------------------------------------------
 
 
+def validate_unroll(name: str, value) -> None:
+    """A ``lax.scan`` unroll factor: a plain integer >= 1 (1 = one step per loop iteration).
+
+    Unrolling changes no result (up to float rounding), only how the sequential scans compile: on
+    a GPU every loop iteration costs loop and launch overhead on top of its small kernels, and
+    unrolling k steps per iteration cuts the iteration count by k (a remainder is handled) at the
+    price of k copies of the loop body to compile.
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"invalid config: {name} must be an integer >= 1 (1 = no unrolling), "
+                         f"got {value!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class RSSMConfig:
     deter: int = 4096
@@ -26,6 +39,12 @@ class RSSMConfig:
     classes: int = 32
     unimix: float = 0.01
     action_clip: float = 1.0
+    # Unroll factor of the observe scan over the batch length T (the world-model loss); the
+    # imagination scans over H use AgentConfig.imag_unroll. See validate_unroll.
+    unroll: int = 1
+
+    def __post_init__(self):  # every construction, dataclasses.replace and override included
+        validate_unroll("rssm.unroll", self.unroll)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -308,6 +327,9 @@ class AgentConfig:
     horizon: int = 333
     return_lambda: float = 0.95
     imag_horizon: int = 15
+    # Unroll factor of every scan over the imagination horizon H: the plain rollout
+    # (rssm.imagine), NLI (imagine.imagine_nested) and the lambda returns. See validate_unroll.
+    imag_unroll: int = 1
     batch_size: int = 16
     batch_length: int = 64
     budget: int = 1_000_000        # env steps; only the guided_obs schedule reads it
@@ -315,6 +337,9 @@ class AgentConfig:
     # Observation keys no encoder or decoder ever reads (RMA+'s simulator state, spec tasks §1);
     # keys starting with "log_" are always ignored as well.
     ignore_keys: tuple = ("sim_state",)
+
+    def __post_init__(self):  # every construction, dataclasses.replace and override included
+        validate_unroll("imag_unroll", self.imag_unroll)
 
     @property
     def discount(self) -> float:

@@ -4,6 +4,9 @@ spec §4.2), both as ``lax.scan`` over the horizon.
 Each returns ``(traj, actor_dist, rewards)``: ``traj`` holds the named state parts, ``action``,
 ``cont`` (c₀ = 1 − is_terminal of the start, then the continue head's mode) and ``weight``, all
 with a leading H + 1 axis; ``actor_dist`` the actor's outputs at every state; ``rewards`` r₁…r_H.
+
+Both rollouts' scans unroll ``imag_unroll`` steps per loop iteration, read from the world
+model's config (config.AgentConfig.imag_unroll; rssm.py says why unrolling helps on a GPU).
 """
 
 from __future__ import annotations
@@ -39,7 +42,8 @@ def imagine(wm: WorldModel, wm_params, actor: Actor, actor_params, start: dict, 
     act = actor.policy(actor_params)
     policy = lambda state, k: act(named_state(state, prefix), k)  # noqa: E731
     states, actions, actor_dist = rssm_lib.imagine(wm.rssm, wm_params["rssm"], start, policy,
-                                                   horizon, noise)
+                                                   horizon, noise,
+                                                   unroll=wm.config.imag_unroll)
     feats = rssm_lib.feat(states)
     rewards = wm.reward(wm_params, feats)[1:]
     traj = {**named_state(states, prefix), "action": actions}
@@ -87,7 +91,8 @@ def imagine_nested(target_wm: WorldModel, target_params, full_wm: WorldModel, fu
         return (state, full_state, action), (state, full_state, action, dist)
 
     xs = (noise["full_latent"], noise["post_latent"], noise["action"][1:], embed_override)
-    _, rest = jax.lax.scan(step, (start, full_start, action0), xs)
+    _, rest = jax.lax.scan(step, (start, full_start, action0), xs,
+                           unroll=target_wm.config.imag_unroll)
     stack = lambda first, later: jnp.concatenate([first[None], later], 0)  # noqa: E731
     states, full_states, actions, actor_dist = jax.tree.map(
         stack, (start, full_start, action0, dist0), rest)

@@ -6,6 +6,11 @@ float32 (the recurrences run in float32; only the matmuls use the compute dtype)
 ``observe`` takes several (rssm, params) cells and scans them jointly: Scaffolder's two world
 models share one scan over time. Samples take uniform noise drawn up front (one draw per update,
 see ``dists.uniform_noise``), so the scans contain no PRNG work.
+
+Both scans take ``unroll`` (``lax.scan``'s: k steps per loop iteration, default 1). The scans are
+sequential and their steps small, so on a GPU the per-iteration loop overhead is a large part of
+their time; unrolling cuts the iterations k-fold for a k-fold larger body to compile. The
+results are the same up to float rounding (config.validate_unroll, tests/test_unroll.py).
 """
 
 from __future__ import annotations
@@ -147,13 +152,14 @@ def obs_step(rssm: RSSM, params, state: dict, action, embed, is_first, noise, in
 
 
 def observe(cells: Sequence[tuple[RSSM, Any]], embeds: Sequence[jax.Array], actions, is_first,
-            noises: Sequence[jax.Array], states: Sequence[dict] | None = None):
+            noises: Sequence[jax.Array], states: Sequence[dict] | None = None,
+            unroll: int = 1):
     """Scan every cell jointly over time.
 
     embeds[i]: (B, T, E_i); actions: (B, T, A), the action each step consumes (a_{t−1});
     is_first: (B, T); noises[i]: (B, T, S, C) uniform noise of cell i's posterior samples;
     states: initial states (default: the learned initial state; index 0 is normally is_first
-    anyway).
+    anyway); unroll: steps per scan iteration (config.RSSMConfig.unroll).
     Returns a list, per cell, of (posts, prior_logits) with a (B, T) leading shape.
     """
     batch = is_first.shape[0]
@@ -173,7 +179,7 @@ def observe(cells: Sequence[tuple[RSSM, Any]], embeds: Sequence[jax.Array], acti
         return new_carry, outs
 
     xs = ([swap(e) for e in embeds], swap(actions), swap(is_first), [swap(n) for n in noises])
-    _, outs = jax.lax.scan(step, list(states), xs)
+    _, outs = jax.lax.scan(step, list(states), xs, unroll=unroll)
     return jax.tree.map(swap, outs)
 
 
@@ -182,10 +188,12 @@ def imagine_noise_shapes(rssm: RSSM, batch: int, action_size: int, horizon: int)
             "action": (horizon + 1, batch, action_size)}
 
 
-def imagine(rssm: RSSM, params, start: dict, policy: Callable, horizon: int, noise: dict):
+def imagine(rssm: RSSM, params, start: dict, policy: Callable, horizon: int, noise: dict,
+            unroll: int = 1):
     """Roll the prior forward ``horizon`` steps from ``start`` (N, ...) with
     ``policy(state, action_noise) -> (action, aux)``; ``noise`` as
-    :func:`imagine_noise_shapes`. Returns (states, actions, auxes), each with a leading H + 1
+    :func:`imagine_noise_shapes`; ``unroll``: steps per scan iteration
+    (config.AgentConfig.imag_unroll). Returns (states, actions, auxes), each with a leading H + 1
     axis (index 0 = start)."""
     action0, aux0 = policy(start, noise["action"][0])
 
@@ -196,6 +204,7 @@ def imagine(rssm: RSSM, params, start: dict, policy: Callable, horizon: int, noi
         action, aux = policy(state, action_noise)
         return (state, action), (state, action, aux)
 
-    _, rest = jax.lax.scan(step, (start, action0), (noise["latent"], noise["action"][1:]))
+    _, rest = jax.lax.scan(step, (start, action0), (noise["latent"], noise["action"][1:]),
+                           unroll=unroll)
     stack = lambda first, later: jnp.concatenate([first[None], later], 0)  # noqa: E731
     return jax.tree.map(stack, (start, action0, aux0), rest)
