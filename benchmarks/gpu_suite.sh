@@ -62,7 +62,8 @@ case "${1:-envs}" in
       "seeds_1|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
       "seeds_8|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=8 --num_envs=16 --chunk_steps=1024 --chunks=2" \
       "dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
-      "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3"
+      "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
+      "cube_large_unroll|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3 --agent.rssm.unroll=4 --agent.imag_unroll=3"
     ;;
   envs_side)  # issues 5 and 7: the touch rule, env counts, the host loop, isolated updates
     together 560 \
@@ -71,6 +72,7 @@ case "${1:-envs}" in
       "hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2" \
       "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
       "update_small|python3 -m benchmarks.agent_update --out $out --env=blind_cube --method=scaffolder,dreamerv3 --size=small --iters=20" \
+      "rssm_unroll|python3 -m benchmarks.rssm_step --out $out --sizes small,large --unroll 1,2,4,8" \
       "host_loop|python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
     ;;
   learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs)
