@@ -33,17 +33,19 @@ with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import no
     from mujoco import mjx  # noqa: F401  (imported here so its notes go to stderr)
 
     from envs_mjx import make
+    from envs_mjx import core
     from envs_mjx.core import wrap_for_training
 
 TASKS = ("blind_pick", "wrist_pick_place", "occluded_pick_place")
 VARIANTS = ("cameras", "physics")
 
 
-def measure(task: str, variant: str, num_envs: int, steps: int, repeats: int) -> dict:
+def measure(task: str, variant: str, num_envs: int, steps: int, repeats: int,
+            spread: bool = False) -> dict:
     start = time.perf_counter()
     env = wrap_for_training(make(task, render_cameras=variant == "cameras"), num_envs=num_envs)
     build_s = time.perf_counter() - start
-    return {**common.time_random_rollout(env, steps, repeats), "env_build_s": build_s}
+    return {**common.time_random_rollout(env, steps, repeats, spread), "env_build_s": build_s}
 
 
 def _emit(log: pathlib.Path, record: dict) -> None:
@@ -70,7 +72,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--spread", action="store_true",
+                        help="start from out-of-step episodes (benchmarks.common.spread_episodes) "
+                             "so the timed steps include auto-resets, as in training")
+    parser.add_argument("--reset", choices=("rounds", "whole"), default="rounds",
+                        help="rounds: the auto-reset resets finished envs only (the default); "
+                             "whole: every env whenever one finished, the behaviour before "
+                             "2026-12-13, for comparison")
     args = parser.parse_args(argv)
+    if args.reset == "whole":  # one round holding every env: the whole-batch reset
+        core.reset_round_size = lambda num_envs: num_envs
     tasks = _parse_list(args.tasks, TASKS, "--tasks", parser)
     variants = _parse_list(args.variants, VARIANTS, "--variants", parser)
     try:
@@ -87,10 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     for task in tasks:
         for num_envs in env_counts:
             for variant in variants:
-                result = measure(task, variant, num_envs, args.steps, args.repeats)
+                result = measure(task, variant, num_envs, args.steps, args.repeats, args.spread)
                 _emit(log, {"date": datetime.datetime.now().isoformat(timespec="seconds"),
                             "card": card, "env": task, "num_envs": num_envs,
-                            "cameras": variant == "cameras", **result,
+                            "cameras": variant == "cameras", "reset": args.reset, **result,
                             "scan_steps": args.steps, "physics_steps_per_env_step": 20,
                             "command": command})
     return 0

@@ -173,26 +173,38 @@ def device_turn():
 
 def random_rollout_fn(env, steps: int):
     """jit of ``steps`` env steps with uniform random actions drawn inside one ``lax.scan``;
-    ``rollout(state, key) -> (state, summed reward)``. ``env`` is batched (``wrap_for_training``)."""
+    ``rollout(state, key) -> (state, summed reward, episodes started)``. ``env`` is batched
+    (``wrap_for_training``)."""
     import jax.numpy as jnp
 
     def body(carry, key):
-        state, reward_sum = carry
+        state, reward_sum, starts = carry
         state = env.step(state, env.action_spec.sample(key, env.batch_shape))
-        return (state, reward_sum + state.reward.sum()), None
+        return (state, reward_sum + state.reward.sum(), starts + state.is_first.sum()), None
 
     def rollout(state, key):
-        (state, reward_sum), _ = jax.lax.scan(body, (state, jnp.zeros(())),
-                                              jax.random.split(key, steps))
-        return state, reward_sum
+        (state, reward_sum, starts), _ = jax.lax.scan(
+            body, (state, jnp.zeros(()), jnp.zeros((), jnp.int32)), jax.random.split(key, steps))
+        return state, reward_sum, starts
 
     return jax.jit(rollout)
 
 
-def time_random_rollout(env, steps: int, repeats: int) -> dict:
+def spread_episodes(env, state):
+    """``state`` with each env's episode step counter drawn uniformly from [0, episode_length):
+    episodes then end out of step, about num_envs / episode_length per step, as they do after
+    a while of training. Straight after a reset every episode ends on the same step, so a short
+    timed rollout would see no auto-reset at all."""
+    import jax.numpy as jnp
+
+    counters = jax.random.randint(jax.random.key(7), env.batch_shape, 0, env.episode_length)
+    return state.replace(info={**state.info, "step": counters.astype(jnp.int32)})
+
+
+def time_random_rollout(env, steps: int, repeats: int, spread: bool = False) -> dict:
     """Env steps/s of a batched env under random actions: compile (ahead of time, outside the
     device turn), warm up once, then the fastest of ``repeats`` timed rollouts (each ending in
-    ``block_until_ready``)."""
+    ``block_until_ready``). ``spread``: start from out-of-step episodes (``spread_episodes``)."""
     import time
 
     import jax.numpy as jnp
@@ -201,22 +213,26 @@ def time_random_rollout(env, steps: int, repeats: int) -> dict:
     # A jitted reset gives the state the exact dtypes the rollout returns (an eager one can
     # leave weak types), so the timed calls reuse the warm-up's executable.
     state = jax.block_until_ready(jax.jit(env.reset)(jax.random.key(0)))
+    if spread:
+        state = spread_episodes(env, state)
     start = time.perf_counter()
     rollout = random_rollout_fn(env, steps).lower(state, jax.random.key(1)).compile()
     compile_s = time.perf_counter() - start
     times = []
     with device_turn():
         start = time.perf_counter()
-        state, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))  # warm-up
+        state, _, _ = jax.block_until_ready(rollout(state, jax.random.key(1)))  # warm-up
         compile_s += time.perf_counter() - start
         for repeat in range(repeats):
             start = time.perf_counter()
-            state, reward_sum = jax.block_until_ready(rollout(state, jax.random.key(2 + repeat)))
+            state, reward_sum, starts = jax.block_until_ready(
+                rollout(state, jax.random.key(2 + repeat)))
             times.append(time.perf_counter() - start)
     return {"steps_per_s": num_envs * steps / min(times), "seconds": min(times),
             "compile_and_first_run_s": compile_s,
             "unstable_episodes": int(state.info["unstable_count"].sum()),
-            "finite": bool(jnp.isfinite(reward_sum))}
+            "finite": bool(jnp.isfinite(reward_sum)), "spread_episodes": spread,
+            "episodes_started_last_rollout": int(starts)}
 
 
 def parse_with_dotted(parser, argv):

@@ -72,6 +72,10 @@ case "${1:-envs}" in
       "hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2" \
       "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
       "update_small|python3 -m benchmarks.agent_update --out $out --env=blind_cube --method=scaffolder,dreamerv3 --size=small --iters=20" \
+      "arm_spread_rounds|python3 -m benchmarks.arm_env --out $out --tasks blind_pick,wrist_pick_place --envs 1024 --steps 25 --repeats 2 --variants cameras --spread" \
+      "arm_spread_whole|python3 -m benchmarks.arm_env --out $out --tasks blind_pick,wrist_pick_place --envs 1024 --steps 25 --repeats 2 --variants cameras --spread --reset whole" \
+      "hand_spread_rounds|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2 --spread" \
+      "hand_spread_whole|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2 --spread --reset whole" \
       "rssm_unroll|python3 -m benchmarks.rssm_step --out $out --sizes small,large --unroll 1,2,4,8" \
       "host_loop|python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
     ;;

@@ -34,6 +34,7 @@ from benchmarks import common
 import jax.numpy as jnp
 
 with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import notes to stdout
+    from envs_mjx import core
     from envs_mjx.core import wrap_for_training
     from envs_mjx.tasks.blind_cube import BlindCube
 
@@ -48,11 +49,12 @@ def _make_env(touch: str) -> BlindCube:
     return env
 
 
-def measure(touch: str, num_envs: int, steps: int, repeats: int) -> dict:
+def measure(touch: str, num_envs: int, steps: int, repeats: int,
+            spread: bool = False) -> dict:
     start = time.perf_counter()
     env = wrap_for_training(_make_env(touch), num_envs=num_envs)
     build_s = time.perf_counter() - start
-    return {**common.time_random_rollout(env, steps, repeats), "env_build_s": build_s}
+    return {**common.time_random_rollout(env, steps, repeats, spread), "env_build_s": build_s}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,7 +65,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--touch", default=",".join(TOUCH_VARIANTS))
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--spread", action="store_true",
+                        help="start from out-of-step episodes (benchmarks.common.spread_episodes) "
+                             "so the timed steps include auto-resets, as in training")
+    parser.add_argument("--reset", choices=("rounds", "whole"), default="rounds",
+                        help="rounds: the auto-reset resets finished envs only (the default); "
+                             "whole: every env whenever one finished, the behaviour before "
+                             "2026-12-13, for comparison")
     args = parser.parse_args(argv)
+    if args.reset == "whole":  # one round holding every env: the whole-batch reset
+        core.reset_round_size = lambda num_envs: num_envs
     env_counts = [int(n) for n in args.envs.split(",")]
     touches = args.touch.split(",")
     bad = [t for t in touches if t not in TOUCH_VARIANTS]
@@ -78,11 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     speeds = {}
     for num_envs in env_counts:
         for touch in touches:
-            result = measure(touch, num_envs, args.steps, args.repeats)
+            result = measure(touch, num_envs, args.steps, args.repeats, args.spread)
             speeds[touch, num_envs] = result["steps_per_s"]
             _emit(log, {"date": datetime.datetime.now().isoformat(timespec="seconds"),
                         "card": card, "env": "blind_cube", "num_envs": num_envs,
-                        "touch": touch, **result, "scan_steps": args.steps,
+                        "touch": touch, "reset": args.reset, **result, "scan_steps": args.steps,
                         "physics_steps_per_env_step": 20, "command": command})
         if "none" in touches:
             overhead = {t: speeds["none", num_envs] / speeds[t, num_envs] - 1

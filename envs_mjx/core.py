@@ -426,6 +426,25 @@ def _select_per_env(done: jax.Array, if_done, otherwise):
     return jax.tree.map(pick, if_done, otherwise)
 
 
+def reset_round_size(num_envs: int) -> int:
+    """Envs reset together in one round of the batch-level auto-reset: 1/16 of the batch.
+
+    With desynchronised episodes of ~100 steps about 1% of the envs finish per step, so one round
+    nearly always suffices, and a reset costs 1/16 of a whole-batch reset (camera tasks render
+    every reset's first frame). All envs finishing at once take 16 rounds of the same total work."""
+    return max(1, -(-num_envs // 16))
+
+
+def _gather(tree, index):
+    return jax.tree.map(lambda leaf: leaf[index], tree)
+
+
+def _scatter(tree, index, values):
+    """``tree`` with rows ``index`` replaced by ``values``; an index equal to the batch size
+    (a padding slot) writes nothing."""
+    return jax.tree.map(lambda leaf, value: leaf.at[index].set(value, mode="drop"), tree, values)
+
+
 class AutoResetWrapper(Wrapper):
     """Delayed auto-reset (see the module docstring), for a single env or a batch of envs.
 
@@ -433,10 +452,12 @@ class AutoResetWrapper(Wrapper):
     ``info["reset_key"]``. ``cached=True`` instead restores the very first initial state of each
     env (cheaper for expensive resets, but every episode then starts the same way: opt-in only).
 
-    Wrap the *batched* env (``wrap_for_training`` does): the reset is then skipped, by a real
-    ``lax.cond``, on every step where no env of the batch has finished, instead of running for
-    every env on every step as it would under ``vmap``. (If the whole step is itself vmapped,
-    e.g. over seeds, the cond becomes a select again; results are the same.)
+    Wrap the *batched* env (``wrap_for_training`` does): only the finished envs are reset, in
+    rounds of ``reset_round_size`` envs gathered from the batch (a ``lax.while_loop`` that runs
+    no round on the many steps where no env has finished), instead of resetting every env on
+    every step as a vmapped per-env wrapper would. Rows are gathered and scattered back, so each
+    env's trajectory is what a per-env auto-reset gives. (If the whole step is itself vmapped,
+    e.g. over seeds, the loop runs as many rounds as the busiest seed needs.)
     """
 
     def __init__(self, env: Env, cached: bool = False):
@@ -463,13 +484,33 @@ class AutoResetWrapper(Wrapper):
         stepped = self.env.step(state, action)
         stepped = stepped.replace(info={**stepped.info, **extra})
 
-        def reset_finished(stepped):
-            fresh = state.info["cached_first"] if self.cached else self.env.reset_each(reset_keys)
-            keep = {k: state.info[k] for k in _KEPT_ACROSS_RESETS if k in state.info}
-            fresh = fresh.replace(info={**fresh.info, **keep, **extra})
-            return _select_per_env(done, fresh, stepped)
+        kept = {k: state.info[k] for k in _KEPT_ACROSS_RESETS if k in state.info}
 
-        return jax.lax.cond(jnp.any(done), reset_finished, lambda stepped: stepped, stepped)
+        def with_kept_info(fresh, kept, extra):
+            return fresh.replace(info={**fresh.info, **kept, **extra})
+
+        if self.cached or len(self.env.batch_shape) != 1:
+            def reset_finished(stepped):
+                fresh = (state.info["cached_first"] if self.cached
+                         else self.env.reset_each(reset_keys))
+                return _select_per_env(done, with_kept_info(fresh, kept, extra), stepped)
+
+            return jax.lax.cond(jnp.any(done), reset_finished, lambda stepped: stepped, stepped)
+
+        num_envs = self.env.batch_shape[0]
+        size = reset_round_size(num_envs)
+
+        def one_round(carry):
+            pending, stepped = carry
+            rows = jnp.nonzero(pending, size=size, fill_value=num_envs)[0]
+            valid_rows = jnp.minimum(rows, num_envs - 1)   # padding slots read row n-1, write none
+            fresh = self.env.reset_each(reset_keys[valid_rows])
+            fresh = with_kept_info(fresh, _gather(kept, valid_rows), _gather(extra, valid_rows))
+            return pending.at[rows].set(False, mode="drop"), _scatter(stepped, rows, fresh)
+
+        _, stepped = jax.lax.while_loop(lambda carry: jnp.any(carry[0]), one_round,
+                                        (done, stepped))
+        return stepped
 
 
 class VmapWrapper(Wrapper):

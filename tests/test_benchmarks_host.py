@@ -197,3 +197,24 @@ def test_rssm_step_rejects_unknown_sizes(capsys):
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "huge" in err and "xlarge" in err
 
+
+
+def test_spread_episodes_end_out_of_step():
+    """benchmarks.common.spread_episodes: step counters spread over [0, episode_length), so on
+    the next step exactly the envs at the last counter value are truncated."""
+    import jax
+    import numpy as np
+
+    from envs_mjx import make
+    from envs_mjx.core import wrap_for_training
+
+    env = wrap_for_training(make("blind_nav"), num_envs=256)
+    state = common.spread_episodes(env, jax.jit(env.reset)(jax.random.key(0)))
+    counters = np.asarray(state.info["step"])
+    assert counters.min() >= 0 and counters.max() < env.episode_length
+    assert len(np.unique(counters)) > env.episode_length // 2   # spread, not all alike
+    action = env.action_spec.sample(jax.random.key(1), env.batch_shape)
+    stepped = jax.jit(env.step)(state, action)
+    np.testing.assert_array_equal(np.asarray(stepped.truncated),
+                                  (counters == env.episode_length - 1)
+                                  & ~np.asarray(stepped.terminated))

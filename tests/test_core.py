@@ -7,7 +7,7 @@ import pytest
 from flax import struct
 
 from envs_mjx.core import (ActionSpec, AutoResetWrapper, Env, EpisodeWrapper, KeySpec, ObsSpec,
-                           VmapWrapper, image, initial_state, next_state, vector,
+                           VmapWrapper, image, initial_state, next_state, reset_round_size, vector,
                            wrap_for_training)
 
 
@@ -173,6 +173,26 @@ def test_batch_level_auto_reset_equals_per_env_auto_reset_under_vmap():
     np.testing.assert_array_equal(np.flatnonzero(got[1].is_first[:, 0]), [2, 5, 8])
     np.testing.assert_array_equal(np.flatnonzero(got[1].is_first[:, 1]), [2, 4, 7])
     np.testing.assert_array_equal(got[1].info["unstable_count"][-1], [0, 1, 0])
+
+
+@pytest.mark.parametrize("num_envs", [17, 40])
+def test_resets_in_rounds_equal_per_env_resets(num_envs):
+    """More envs finish at once than one reset round holds (17 and 40 envs: rounds of 2 and 3):
+    the rounds must still reset every finished env, and each with its own key."""
+    def inner():
+        return EpisodeWrapper(CountingEnv(terminate_at=2, episode_length=3))
+
+    assert reset_round_size(num_envs) < num_envs
+    per_env = VmapWrapper(AutoResetWrapper(inner()), num_envs)
+    batch_level = AutoResetWrapper(VmapWrapper(inner(), num_envs))
+    # a few envs blow up early, so later episodes end out of step across the batch
+    actions = jnp.zeros((10, num_envs, 1)).at[3, ::5].set(1.0)
+    key = jax.random.PRNGKey(2)   # raw uint32 keys compare as arrays
+    expected = rollout_fn(per_env)(key, actions)
+    got = rollout_fn(batch_level)(key, actions)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(expected)):
+        np.testing.assert_array_equal(a, b)
+    assert int(got[1].is_first[2].sum()) == num_envs      # every env finished at call 2
 
 
 class TraceCountingEnv(CountingEnv):
