@@ -149,6 +149,9 @@ def _wait_for_everyone_compiled(timeout_s: float = 900.0) -> None:
         time.sleep(0.2)
 
 
+_held_lock = None   # the open lock file of a process that keeps its turn (see device_turn)
+
+
 @contextlib.contextmanager
 def device_turn():
     """Hold the accelerator alone for a timed section; yields the seconds spent waiting.
@@ -156,19 +159,27 @@ def device_turn():
     Several benchmark processes may then share one lent machine: they compile side by side
     (compilation is host work, and the machine has many cores) and take turns for the parts that
     are timed, through an exclusive ``flock`` on the file ``$SCAFFOLDER_BENCH_LOCK``. Without
-    that variable this does nothing and waits 0 s."""
+    that variable this does nothing and waits 0 s. With ``SCAFFOLDER_BENCH_STICKY=1`` a process
+    keeps its turn from its first timed part until it exits: a process with several measurements
+    then compiles its later ones while no other process is timing."""
+    global _held_lock
     path = os.environ.get("SCAFFOLDER_BENCH_LOCK")
-    if not path:
+    if not path or _held_lock is not None:
         yield 0.0
         return
     start = time.perf_counter()
     _wait_for_everyone_compiled()
-    with open(path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield time.perf_counter() - start
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    handle = open(path, "a")
+    fcntl.flock(handle, fcntl.LOCK_EX)
+    if os.environ.get("SCAFFOLDER_BENCH_STICKY") == "1":
+        _held_lock = handle   # released by the kernel when the process exits
+        yield time.perf_counter() - start
+        return
+    try:
+        yield time.perf_counter() - start
+    finally:
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        handle.close()
 
 
 def random_rollout_fn(env, steps: int):

@@ -65,19 +65,23 @@ case "${1:-envs}" in
       "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
       "cube_large_unroll|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3 --agent.rssm.unroll=4 --agent.imag_unroll=3"
     ;;
-  envs_side)  # issues 5 and 7: the touch rule, env counts, the host loop, isolated updates
+  envs_side)  # issues 5, 6 and 7: touch rule, env counts, reset rounds, RSSM unroll, host loop
+    # one measurement per process, so the barrier makes every timing clean (the host loop's
+    # second architecture compiles while it keeps its turn: SCAFFOLDER_BENCH_STICKY)
     together 560 \
       "hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2" \
       "hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2" \
       "hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2" \
       "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
-      "update_small|python3 -m benchmarks.agent_update --out $out --env=blind_cube --method=scaffolder,dreamerv3 --size=small --iters=20" \
-      "arm_spread_rounds|python3 -m benchmarks.arm_env --out $out --tasks blind_pick,wrist_pick_place --envs 1024 --steps 25 --repeats 2 --variants cameras --spread" \
-      "arm_spread_whole|python3 -m benchmarks.arm_env --out $out --tasks blind_pick,wrist_pick_place --envs 1024 --steps 25 --repeats 2 --variants cameras --spread --reset whole" \
       "hand_spread_rounds|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2 --spread" \
       "hand_spread_whole|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2 --spread --reset whole" \
-      "rssm_unroll|python3 -m benchmarks.rssm_step --out $out --sizes small,large --unroll 1,2,4,8" \
-      "host_loop|python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
+      "arm_spread_rounds|python3 -m benchmarks.arm_env --out $out --tasks blind_pick --envs 1024 --steps 25 --repeats 2 --variants cameras --spread" \
+      "arm_spread_whole|python3 -m benchmarks.arm_env --out $out --tasks blind_pick --envs 1024 --steps 25 --repeats 2 --variants cameras --spread --reset whole" \
+      "rssm_small_1|python3 -m benchmarks.rssm_step --out $out --sizes small --unroll 1" \
+      "rssm_small_4|python3 -m benchmarks.rssm_step --out $out --sizes small --unroll 4" \
+      "rssm_large_1|python3 -m benchmarks.rssm_step --out $out --sizes large --unroll 1" \
+      "rssm_large_4|python3 -m benchmarks.rssm_step --out $out --sizes large --unroll 4" \
+      "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
     ;;
   learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs)
     export LEARN_STEPS=${LEARN_STEPS:-10000}

@@ -47,6 +47,7 @@ import itertools
 import statistics
 import sys
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -134,39 +135,47 @@ def forward_backward(run):
     return jax.grad(loss, argnums=(0, 2))
 
 
-def time_scan(fn, args: tuple, repeats: int) -> tuple[float, float]:
-    """(median seconds of one call after a warm-up, compile seconds)."""
+def compile_scan(fn, args: tuple) -> tuple[Any, float]:
+    """(the compiled ``fn``, compile seconds)."""
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - start
+    return compiled, time.perf_counter() - start
+
+
+def time_compiled(compiled, args: tuple, repeats: int) -> float:
+    """Median seconds of one call after a warm-up."""
+    jax.block_until_ready(compiled(*args))
     times = []
-    with common.device_turn():
+    for _ in range(repeats):
+        start = time.perf_counter()
         jax.block_until_ready(compiled(*args))
-        for _ in range(repeats):
-            start = time.perf_counter()
-            jax.block_until_ready(compiled(*args))
-            times.append(time.perf_counter() - start)
-    return statistics.median(times), compile_s
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
 
 
 def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: int,
                  repeats: int, unroll: int = 1) -> dict:
     """Per-step microseconds of obs_step (batch B, T steps) and img_step (B*T, H steps), both
-    scans unrolling ``unroll`` steps per loop iteration."""
+    scans unrolling ``unroll`` steps per loop iteration. All four scans compile first, then are
+    timed in one device turn (benchmarks.common.device_turn)."""
     rssm = make_rssm(config)
     params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), action_size, embed_size)
     batch, length, horizon = config.batch_size, config.batch_length, config.imag_horizon
     cases = {"obs": (obs_scan(rssm, unroll), batch, length, embed_size),
              "img": (img_scan(rssm, unroll), batch * length, horizon, None)}
-    result, compile_s = {}, 0.0
+    timed, compile_s = [], 0.0
     for name, (run, width, steps, embed) in cases.items():
         floats, rest = step_inputs(rssm, jax.random.PRNGKey(1), steps, width, action_size, embed)
         start = rssm_lib.initial_state(rssm, params, (width,))
         args = (params, start, floats, rest)
         for suffix, fn in (("us", run), ("fwdbwd_us", forward_backward(run))):
-            seconds, compiled_in = time_scan(fn, args, repeats)
-            result[f"{name}_step_{suffix}"] = seconds / steps * 1e6
+            compiled, compiled_in = compile_scan(fn, args)
+            timed.append((f"{name}_step_{suffix}", compiled, args, steps))
             compile_s += compiled_in
+    result = {}
+    with common.device_turn():
+        for key, compiled, args, steps in timed:
+            result[key] = time_compiled(compiled, args, repeats) / steps * 1e6
     result.update(obs_batch=batch, obs_steps=length, img_batch=batch * length,
                   img_steps=horizon, compile_s=compile_s)
     return result

@@ -218,3 +218,47 @@ def test_spread_episodes_end_out_of_step():
     np.testing.assert_array_equal(np.asarray(stepped.truncated),
                                   (counters == env.episode_length - 1)
                                   & ~np.asarray(stepped.terminated))
+
+
+def _lock_is_free(path) -> bool:
+    import fcntl
+
+    with open(path, "a") as other:   # a second open file description: flock conflicts with it
+        try:
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False
+        fcntl.flock(other, fcntl.LOCK_UN)
+        return True
+
+
+def test_device_turn_holds_the_lock_only_while_timing(tmp_path, monkeypatch):
+    lock = tmp_path / "bench.lock"
+    monkeypatch.delenv("SCAFFOLDER_BENCH_LOCK", raising=False)
+    with common.device_turn() as waited:   # no lock configured: a no-op
+        assert waited == 0.0
+    monkeypatch.setenv("SCAFFOLDER_BENCH_LOCK", str(lock))
+    monkeypatch.setenv("SCAFFOLDER_BENCH_BARRIER", f"{tmp_path / 'barrier'}:1")
+    monkeypatch.setattr(common, "_arrived_at_barrier", False)
+    monkeypatch.setattr(common, "_held_lock", None)
+    with common.device_turn():
+        assert not _lock_is_free(lock)
+    assert _lock_is_free(lock)
+    assert len(list((tmp_path / "barrier").iterdir())) == 1   # this process arrived once
+    # sticky: the first turn is kept, so later timed parts (and the compiles between them)
+    # never overlap another process's timing
+    monkeypatch.setenv("SCAFFOLDER_BENCH_STICKY", "1")
+    with common.device_turn():
+        pass
+    assert not _lock_is_free(lock)
+    with common.device_turn() as waited:
+        assert waited == 0.0 and not _lock_is_free(lock)
+    common._held_lock.close()   # what process exit does
+    assert _lock_is_free(lock)
+
+
+def test_a_malformed_barrier_is_refused(monkeypatch, tmp_path):
+    monkeypatch.setattr(common, "_arrived_at_barrier", False)
+    monkeypatch.setenv("SCAFFOLDER_BENCH_BARRIER", str(tmp_path))   # no ":N"
+    with pytest.raises(ValueError, match="SCAFFOLDER_BENCH_BARRIER must be DIR:N"):
+        common._wait_for_everyone_compiled()
