@@ -6,7 +6,9 @@
 #   bash benchmarks/gpu_suite.sh train       # fused-loop throughput targets (issue 7)
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
 #   bash benchmarks/gpu_suite.sh train_side|envs_side|learn_side
-#       # the plan for three calls: side by side behind a compile barrier (see `together`)
+#       # the plan for three calls: side by side behind a compile barrier (see `together`).
+#       # 30 device minutes hold three such calls only if the machine stays warm between them
+#       # (it goes back 30 s after a call): fire each next call as soon as the last returns.
 set -u
 out=${OUT:-benchmarks/results}
 mkdir -p "$out"
@@ -56,7 +58,7 @@ case "${1:-envs}" in
   # in parallel, wait at a barrier until every one has compiled (clean timings: no compiler
   # competes with a timed part), then take turns on the card.
   train_side)  # issue 7: the throughput targets
-    together 560 \
+    together ${SIDE_LIMIT:-520} \
       "cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
       "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2" \
       "seeds_1|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
@@ -68,7 +70,7 @@ case "${1:-envs}" in
   envs_side)  # issues 5, 6 and 7: touch rule, env counts, reset rounds, RSSM unroll, host loop
     # one measurement per process, so the barrier makes every timing clean (the host loop's
     # second architecture compiles while it keeps its turn: SCAFFOLDER_BENCH_STICKY)
-    together 560 \
+    together ${SIDE_LIMIT:-480} \
       "hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2" \
       "hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2" \
       "hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2" \
@@ -85,7 +87,7 @@ case "${1:-envs}" in
     ;;
   learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs)
     export LEARN_STEPS=${LEARN_STEPS:-10000}
-    echo "=== learn (limit ${LEARN_LIMIT:-540}s)"; learn_together "${LEARN_LIMIT:-540}"
+    echo "=== learn (limit ${LEARN_LIMIT:-480}s)"; learn_together "${LEARN_LIMIT:-480}"
     ;;
   final)  # one lent session for everything: measurements compile side by side and take turns
     # on the card for their timed parts (benchmarks.common.device_turn); then the three blind_nav
