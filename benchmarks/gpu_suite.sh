@@ -86,7 +86,7 @@ case "${1:-envs}" in
       "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
     ;;
   learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs)
-    export LEARN_STEPS=${LEARN_STEPS:-10000}
+    export LEARN_STEPS=${LEARN_STEPS:-8000} LEARN_EVAL=${LEARN_EVAL:-4000}
     echo "=== learn (limit ${LEARN_LIMIT:-480}s)"; learn_together "${LEARN_LIMIT:-480}"
     ;;
   final)  # one lent session for everything: measurements compile side by side and take turns
