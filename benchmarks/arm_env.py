@@ -33,7 +33,6 @@ with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import no
     from mujoco import mjx  # noqa: F401  (imported here so its notes go to stderr)
 
     from envs_mjx import make
-    from envs_mjx import core
     from envs_mjx.core import wrap_for_training
 
 TASKS = ("blind_pick", "wrist_pick_place", "occluded_pick_place")
@@ -72,16 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--spread", action="store_true",
-                        help="start from out-of-step episodes (benchmarks.common.spread_episodes) "
-                             "so the timed steps include auto-resets, as in training")
-    parser.add_argument("--reset", choices=("rounds", "whole"), default="rounds",
-                        help="rounds: the auto-reset resets finished envs only (the default); "
-                             "whole: every env whenever one finished, the behaviour before "
-                             "2026-12-13, for comparison")
+    common.add_reset_arguments(parser)
     args = parser.parse_args(argv)
-    if args.reset == "whole":  # one round holding every env: the whole-batch reset
-        core.reset_round_size = lambda num_envs: num_envs
+    common.apply_reset_choice(args)
     tasks = _parse_list(args.tasks, TASKS, "--tasks", parser)
     variants = _parse_list(args.variants, VARIANTS, "--variants", parser)
     try:

@@ -212,6 +212,25 @@ def spread_episodes(env, state):
     return state.replace(info={**state.info, "step": counters.astype(jnp.int32)})
 
 
+def add_reset_arguments(parser) -> None:
+    """The env benchmarks' ``--spread`` and ``--reset`` flags (see ``apply_reset_choice``)."""
+    parser.add_argument("--spread", action="store_true",
+                        help="start from out-of-step episodes (benchmarks.common.spread_episodes) "
+                             "so the timed steps include auto-resets, as in training")
+    parser.add_argument("--reset", choices=("rounds", "whole"), default="rounds",
+                        help="rounds: the auto-reset resets finished envs only (the default); "
+                             "whole: every env whenever one finished, the behaviour before "
+                             "2026-12-13, for comparison")
+
+
+def apply_reset_choice(args) -> None:
+    """``--reset whole``: one reset round holding every env, i.e. the whole-batch reset."""
+    if args.reset == "whole":
+        from envs_mjx import core
+
+        core.reset_round_size = lambda num_envs: num_envs
+
+
 def time_random_rollout(env, steps: int, repeats: int, spread: bool = False) -> dict:
     """Env steps/s of a batched env under random actions: compile (ahead of time, outside the
     device turn), warm up once, then the fastest of ``repeats`` timed rollouts (each ending in

@@ -34,7 +34,6 @@ from benchmarks import common
 import jax.numpy as jnp
 
 with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import notes to stdout
-    from envs_mjx import core
     from envs_mjx.core import wrap_for_training
     from envs_mjx.tasks.blind_cube import BlindCube
 
@@ -65,16 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--touch", default=",".join(TOUCH_VARIANTS))
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--spread", action="store_true",
-                        help="start from out-of-step episodes (benchmarks.common.spread_episodes) "
-                             "so the timed steps include auto-resets, as in training")
-    parser.add_argument("--reset", choices=("rounds", "whole"), default="rounds",
-                        help="rounds: the auto-reset resets finished envs only (the default); "
-                             "whole: every env whenever one finished, the behaviour before "
-                             "2026-12-13, for comparison")
+    common.add_reset_arguments(parser)
     args = parser.parse_args(argv)
-    if args.reset == "whole":  # one round holding every env: the whole-batch reset
-        core.reset_round_size = lambda num_envs: num_envs
+    common.apply_reset_choice(args)
     env_counts = [int(n) for n in args.envs.split(",")]
     touches = args.touch.split(",")
     bad = [t for t in touches if t not in TOUCH_VARIANTS]
