@@ -235,8 +235,6 @@ def time_random_rollout(env, steps: int, repeats: int, spread: bool = False) -> 
     """Env steps/s of a batched env under random actions: compile (ahead of time, outside the
     device turn), warm up once, then the fastest of ``repeats`` timed rollouts (each ending in
     ``block_until_ready``). ``spread``: start from out-of-step episodes (``spread_episodes``)."""
-    import time
-
     import jax.numpy as jnp
 
     num_envs = env.batch_shape[0]

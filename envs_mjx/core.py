@@ -486,8 +486,8 @@ class AutoResetWrapper(Wrapper):
 
         kept = {k: state.info[k] for k in _KEPT_ACROSS_RESETS if k in state.info}
 
-        def with_kept_info(fresh, kept, extra):
-            return fresh.replace(info={**fresh.info, **kept, **extra})
+        def with_kept_info(fresh, kept_rows, extra_rows):
+            return fresh.replace(info={**fresh.info, **kept_rows, **extra_rows})
 
         if self.cached or len(self.env.batch_shape) != 1:
             def reset_finished(stepped):

@@ -53,7 +53,8 @@ BLOCKS: dict[str, dict[str, Any]] = {
     # Many parallel envs at the same train ratio: fewer sequential env steps per update. The
     # spec's 4 envs leave the MJX tasks bound by env latency on a GPU (each batched step is 20
     # sequential physics substeps; an H100 ran the hand at 1024 envs in 126 ms a batched step,
-    # 8,124 env steps/s), so that run would be no faster than the paper's 4 CPU envs.
+    # 8,124 env steps/s), so such a run may be no faster than the paper's 4 CPU envs. The gain
+    # of this block on a GPU is not measured yet.
     "wide": {"run.num_envs": 256},
 }
 # Fields that may change between the original command and a resume of it.
