@@ -127,26 +127,36 @@ def markdown_table(records: list[dict], columns: list[str]) -> str:
 _arrived_at_barrier = False
 
 
-def _wait_for_everyone_compiled(timeout_s: float = 900.0) -> None:
-    """With ``SCAFFOLDER_BENCH_BARRIER=DIR:N``, the first timed section of each process waits
-    until N processes have reached theirs. Timing while others still compile is not clean: their
-    compilers take the host's cores (slowing kernel launches, which latency-bound steps feel) and
-    their autotuning runs kernels on the card. A 2026-12-13 H100 run without the barrier timed the
-    hand at 3,400 env steps/s against 8,100 alone."""
+def _wait_for_everyone_compiled(default_timeout_s: float = 900.0) -> None:
+    """With ``SCAFFOLDER_BENCH_BARRIER=DIR:N[:SECONDS]``, the first timed section of each process
+    waits until N processes have reached theirs (or left: a launcher touches a file in DIR for
+    each process that exits, so a crash frees the others), or SECONDS have passed. Timing while
+    others still compile is not clean: their compilers take the host's cores (slowing kernel
+    launches, which latency-bound steps feel) and their autotuning runs kernels on the card. A
+    2026-12-13 H100 run without the barrier timed the hand at 3,400 env steps/s against 8,100
+    alone. Whether the barrier was full is printed to stderr, for the log."""
     global _arrived_at_barrier
     spec = os.environ.get("SCAFFOLDER_BENCH_BARRIER")
     if not spec or _arrived_at_barrier:
         return
-    folder, _, count = spec.rpartition(":")
-    if not folder or not count.isdigit():
-        raise ValueError(f"SCAFFOLDER_BENCH_BARRIER must be DIR:N (N processes), got {spec!r}")
-    folder = pathlib.Path(folder)
+    parts = spec.split(":")
+    timeout_s = default_timeout_s
+    if len(parts) == 3 and parts[2].replace(".", "", 1).isdigit():
+        timeout_s = float(parts.pop())
+    if len(parts) != 2 or not parts[0] or not parts[1].isdigit():
+        raise ValueError("SCAFFOLDER_BENCH_BARRIER must be DIR:N or DIR:N:SECONDS "
+                         f"(N processes, SECONDS at most), got {spec!r}")
+    folder, count = pathlib.Path(parts[0]), int(parts[1])
     folder.mkdir(parents=True, exist_ok=True)
     (folder / str(os.getpid())).touch()
     _arrived_at_barrier = True
-    deadline = time.monotonic() + timeout_s
-    while len(list(folder.iterdir())) < int(count) and time.monotonic() < deadline:
+    start = time.monotonic()
+    while len(list(folder.iterdir())) < count and time.monotonic() - start < timeout_s:
         time.sleep(0.2)
+    arrived = len(list(folder.iterdir()))
+    outcome = "full" if arrived >= count else f"timed out after {timeout_s:.0f} s"
+    print(f"barrier: {min(arrived, count)}/{count} processes compiled or gone ({outcome}); "
+          f"waited {time.monotonic() - start:.1f} s", file=sys.stderr, flush=True)
 
 
 _held_lock = None   # the open lock file of a process that keeps its turn (see device_turn)

@@ -35,15 +35,19 @@ learn_together() {  # learn_together SECONDS: the three blind_nav runs side by s
     --exclude='events.*' -C /tmp learn
 }
 side_by_side() {  # side_by_side NAME SECONDS COMMAND...: start one measurement in the background
-  local name=$1 limit=$2; shift 2
+  local name=$1 limit=$2 barrier=${SCAFFOLDER_BENCH_BARRIER:-}; shift 2
   echo "=== [$name] $* (limit ${limit}s)"
-  timeout "$limit" "$@" > "/tmp/logs/$name.log" 2>&1 &
+  # a measurement that exits (crash, limit) before the barrier frees those waiting there
+  ( timeout "$limit" "$@" > "/tmp/logs/$name.log" 2>&1
+    [ -n "$barrier" ] && mkdir -p "${barrier%%:*}" && touch "${barrier%%:*}/exited-$name" ) &
 }
 together() {  # together SECONDS "NAME|COMMAND" ...: side by side behind one compile barrier
   local limit=$1 item; shift
   mkdir -p /tmp/logs
   export SCAFFOLDER_BENCH_LOCK=/tmp/bench.lock XLA_PYTHON_CLIENT_PREALLOCATE=false
-  export SCAFFOLDER_BENCH_BARRIER=/tmp/barrier-$$:$#
+  # timed parts wait for every compile, but for at most 55% of the limit: a compile that
+  # never ends must not cost the others their measurement (each log says if it was full)
+  export SCAFFOLDER_BENCH_BARRIER=/tmp/barrier-$$:$#:$((limit * 55 / 100))
   for item in "$@"; do side_by_side "${item%%|*}" "$limit" ${item#*|}; done
   wait
   unset SCAFFOLDER_BENCH_LOCK SCAFFOLDER_BENCH_BARRIER XLA_PYTHON_CLIENT_PREALLOCATE

@@ -4,6 +4,7 @@ host replay's contents. No timing assertions (speed is measured on the GPU only)
 
 import json
 import re
+import time
 
 import numpy as np
 import pytest
@@ -262,3 +263,22 @@ def test_a_malformed_barrier_is_refused(monkeypatch, tmp_path):
     monkeypatch.setenv("SCAFFOLDER_BENCH_BARRIER", str(tmp_path))   # no ":N"
     with pytest.raises(ValueError, match="SCAFFOLDER_BENCH_BARRIER must be DIR:N"):
         common._wait_for_everyone_compiled()
+
+
+def test_the_barrier_gives_up_after_its_seconds_and_counts_exited_processes(
+        monkeypatch, tmp_path, capsys):
+    folder = tmp_path / "barrier"
+    monkeypatch.setattr(common, "_arrived_at_barrier", False)
+    monkeypatch.setenv("SCAFFOLDER_BENCH_BARRIER", f"{folder}:3:0.5")
+    start = time.monotonic()
+    common._wait_for_everyone_compiled()   # alone of 3: waits 0.5 s, then goes on
+    assert 0.5 <= time.monotonic() - start < 5.0
+    assert "1/3" in capsys.readouterr().err
+    # a process that exited (the launcher touches exited-NAME) counts as arrived
+    (folder / "exited-cube_large").touch()
+    (folder / "12345").touch()
+    monkeypatch.setattr(common, "_arrived_at_barrier", False)
+    start = time.monotonic()
+    common._wait_for_everyone_compiled()
+    err = capsys.readouterr().err
+    assert "3/3" in err and "(full)" in err and time.monotonic() - start < 0.5
