@@ -70,6 +70,7 @@ case "${1:-envs}" in
       "dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
       "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
       "cube_large_unroll|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3 --agent.rssm.unroll=4 --agent.imag_unroll=3" \
+      "cube_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
       "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
     ;;
   envs_learn)  # issues 5 and 4 in one call, when two calls are all a session can get: the hand
@@ -78,7 +79,10 @@ case "${1:-envs}" in
       "hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2" \
       "hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2" \
       "hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2" \
-      "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2"
+      "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
+      "rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large" \
+      "rssm_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python3 -m benchmarks.rssm_step --out $out --sizes large" \
+      "rssm_large_nographs|env XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 -m benchmarks.rssm_step --out $out --sizes large"
     export LEARN_STEPS=${LEARN_STEPS:-8000} LEARN_EVAL=${LEARN_EVAL:-4000}
     echo "=== learn (limit ${LEARN_LIMIT:-385}s)"; learn_together "${LEARN_LIMIT:-385}"
     ;;

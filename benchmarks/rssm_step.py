@@ -43,6 +43,7 @@ Records (one per size, unroll factor and method, ``"bench": "rssm_step"``) go to
 from __future__ import annotations
 
 import argparse
+import os
 import itertools
 import statistics
 import sys
@@ -258,7 +259,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                       "stoch": r.stoch, "classes": r.classes, "action_size": args.action_size,
                       "embed_size": embed_size, **times, **floor(method_config, times),
                       "repeats": args.repeats, "peak_mem_gb": common.peak_memory_gb(),
-                      "command": command, "git_sha": common.git_sha()}
+                      "command": command, "git_sha": common.git_sha(),
+                      "xla_flags": os.environ.get("XLA_FLAGS", "")}
             common.append_record(record, path)
             records.append(record)
         print(f"{size} (unroll {unroll}): obs_step {times['obs_step_fwdbwd_us']:.1f} us, "
