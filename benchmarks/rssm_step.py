@@ -43,8 +43,8 @@ Records (one per size, unroll factor and method, ``"bench": "rssm_step"``) go to
 from __future__ import annotations
 
 import argparse
-import os
 import itertools
+import os
 import statistics
 import sys
 import time
