@@ -73,6 +73,16 @@ case "${1:-envs}" in
       "cube_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
       "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
     ;;
+  train_core)  # issue 7's targets only, when the device time left holds one short call
+    together ${SIDE_LIMIT:-440} \
+      "cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
+      "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2" \
+      "seeds_1|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
+      "seeds_8|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=8 --num_envs=16 --chunk_steps=1024 --chunks=2" \
+      "dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
+      "cube_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
+      "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
+    ;;
   envs_learn)  # issues 5 and 4 in one call, when two calls are all a session can get: the hand
     # (touch rule, 4096 envs) side by side behind the barrier, then the blind_nav runs
     together ${ENVS_LIMIT:-170} \
