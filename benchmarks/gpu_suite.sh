@@ -83,6 +83,21 @@ case "${1:-envs}" in
       "cube_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
       "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
     ;;
+  short)  # the numbers that decide issues 5 and 7 when one short call is all that is left:
+    # the hand (touch rule, 256 and 4096 envs) and the RSSM floor with while loops as CUDA
+    # graphs, then the two headline training runs with only each other compiling
+    together ${ENVS_LIMIT:-160} \
+      "hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2" \
+      "hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2" \
+      "hand_256|python3 -m benchmarks.hand_env --out $out --envs 256 --touch 92 --steps 25 --repeats 2" \
+      "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
+      "rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large" \
+      "rssm_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python3 -m benchmarks.rssm_step --out $out --sizes large"
+    mv "$out/logs.tar.gz" "$out/logs-envs.tar.gz"; rm -rf /tmp/logs
+    together ${TRAIN_LIMIT:-230} \
+      "cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
+      "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2"
+    ;;
   envs_learn)  # issues 5 and 4 in one call, when two calls are all a session can get: the hand
     # (touch rule, 4096 envs) side by side behind the barrier, then the blind_nav runs
     together ${ENVS_LIMIT:-170} \
