@@ -94,7 +94,7 @@ case "${1:-envs}" in
       "rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large" \
       "rssm_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python3 -m benchmarks.rssm_step --out $out --sizes large"
     mv "$out/logs.tar.gz" "$out/logs-envs.tar.gz"; rm -rf /tmp/logs
-    together ${TRAIN_LIMIT:-230} \
+    [ "${TRAIN_LIMIT:-230}" = 0 ] || together ${TRAIN_LIMIT:-230} \
       "cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
       "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2"
     ;;
