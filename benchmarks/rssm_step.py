@@ -25,6 +25,11 @@ actions, and embeddings for obs_step). Each scan is AOT-compiled, run once, then
 time. Actions come in as inputs, so the actor MLP between imagined steps is not part of the
 floor.
 
+Each step also records its matmul GFLOP (``benchmarks.flops``: forward, and forward+backward)
+and the TFLOP/s that timing achieves, so the floor can be read against the card's matrix peak:
+a step far below it is bound by its elementwise kernels, memory traffic or launches, not by the
+matrix units.
+
 ``--unroll`` (a comma list, default 1) repeats every measurement per ``lax.scan`` unroll factor
 (both scans unroll k steps per loop iteration: the agent's ``rssm.unroll`` and ``imag_unroll``).
 On a GPU each scan iteration costs loop overhead on top of its small kernels, so the floor per
@@ -53,7 +58,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from benchmarks import common
+from benchmarks import common, flops
 from scaffolder_jax import config as config_lib
 from scaffolder_jax import rssm as rssm_lib
 from scaffolder_jax.world_model import compute_dtype
@@ -169,14 +174,17 @@ def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: i
         floats, rest = step_inputs(rssm, jax.random.PRNGKey(1), steps, width, action_size, embed)
         start = rssm_lib.initial_state(rssm, params, (width,))
         args = (params, start, floats, rest)
-        for suffix, fn in (("us", run), ("fwdbwd_us", forward_backward(run))):
+        for suffix, fn in (("", run), ("_fwdbwd", forward_backward(run))):
             compiled, compiled_in = compile_scan(fn, args)
-            timed.append((f"{name}_step_{suffix}", compiled, args, steps))
+            gflop = flops.count_flops(fn, *args) / steps / 1e9
+            timed.append((f"{name}_step{suffix}", compiled, args, steps, gflop))
             compile_s += compiled_in
     result = {}
     with common.device_turn():
-        for key, compiled, args, steps in timed:
-            result[key] = time_compiled(compiled, args, repeats) / steps * 1e6
+        for key, compiled, args, steps, gflop in timed:
+            step_us = time_compiled(compiled, args, repeats) / steps * 1e6
+            result.update({f"{key}_us": step_us, f"{key}_gflop": gflop,
+                           f"{key}_tflops": gflop / step_us * 1e-3})
     result.update(obs_batch=batch, obs_steps=length, img_batch=batch * length,
                   img_steps=horizon, compile_s=compile_s)
     return result

@@ -182,8 +182,18 @@ def test_rssm_step_debug_records(tmp_path):
         assert record["precision"] == "bfloat16"  # as configured, no debug block here
         assert (record["obs_batch"], record["obs_steps"]) == (16, 64)
         assert (record["img_batch"], record["img_steps"]) == (1024, 15)
-        for key in ("obs_step_us", "obs_step_fwdbwd_us", "img_step_us", "img_step_fwdbwd_us"):
-            assert record[key] > 0
+        for key in ("obs_step", "obs_step_fwdbwd", "img_step", "img_step_fwdbwd"):
+            assert record[f"{key}_us"] > 0
+            assert record[f"{key}_tflops"] == pytest.approx(
+                record[f"{key}_gflop"] / record[f"{key}_us"] * 1e-3)
+        # the GRU's matmuls dominate; the backward pass costs about twice the forward
+        assert 2.0 < record["img_step_fwdbwd_gflop"] / record["img_step_gflop"] < 3.2
+        # img_step at B*T: the GRU and the prior MLP, 2·M·N·K each (no embed input)
+        latent, units = size.stoch * size.classes, size.rssm_units
+        img = 2 * 1024 * ((latent + rssm_step.DEFAULT_ACTION_SIZE) * units
+                          + 3 * size.deter * (units + size.deter)
+                          + size.deter * units + units * latent) / 1e9
+        assert record["img_step_gflop"] == pytest.approx(img, rel=1e-6)
         assert record["sequential_steps_per_update"] == 64 + 15 * rollouts
         floor_ms = (64 * record["obs_step_fwdbwd_us"]
                     + 15 * rollouts * record["img_step_fwdbwd_us"]) / 1e3
