@@ -13,14 +13,20 @@ load.
 Sharded states (several devices) are saved shard by shard and restored into the shardings of the
 restore target (``loop.abstract_run_state`` carries the run's), so a run can resume on another
 number of devices.
+
+Zero-size arrays (``mjx.Data.act`` of a model without actuator activations, such as the Shadow
+Hand) hold nothing, and orbax refuses to save them: they are stored as empty nodes and rebuilt
+from the restore target's shape, dtype and sharding.
 """
 
 from __future__ import annotations
 
+import math
 import pathlib
 import shutil
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 
@@ -35,6 +41,28 @@ def abstract_like(tree, sharding: jax.sharding.Sharding | None = None):
         return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=placed)
 
     return jax.tree.map(describe, tree)
+
+
+def _is_empty(leaf) -> bool:
+    return math.prod(leaf.shape) == 0
+
+
+def without_empty_arrays(tree):
+    """``tree`` with every zero-size leaf replaced by None (an empty node to orbax)."""
+    return jax.tree.map(lambda x: None if _is_empty(x) else x, tree)
+
+
+def with_empty_arrays(restored, target):
+    """Refill the None nodes that :func:`without_empty_arrays` left, from ``target`` (arrays or
+    ``jax.ShapeDtypeStruct``): zeros of the target's shape and dtype on its sharding."""
+    def refill(got, want):
+        if got is not None:
+            return got
+        empty = jnp.zeros(want.shape, want.dtype)
+        sharding = getattr(want, "sharding", None)
+        return empty if sharding is None else jax.device_put(empty, sharding)
+
+    return jax.tree.map(refill, restored, target, is_leaf=lambda x: x is None)
 
 
 class Checkpointer:
@@ -70,7 +98,8 @@ class Checkpointer:
         return sorted(self._manager.all_steps())
 
     def save(self, step: int, state) -> None:
-        self._manager.save(int(step), args=ocp.args.StandardSave(state), force=True)
+        self._manager.save(int(step), args=ocp.args.StandardSave(without_empty_arrays(state)),
+                           force=True)
         self._manager.wait_until_finished()
 
     def restore_latest(self, abstract_state, log=print):
@@ -93,7 +122,9 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"no finished checkpoint in {self.directory}")
         abstract_state = abstract_like(abstract_state)
-        return self._manager.restore(step, args=ocp.args.StandardRestore(abstract_state))
+        restored = self._manager.restore(
+            step, args=ocp.args.StandardRestore(without_empty_arrays(abstract_state)))
+        return with_empty_arrays(restored, abstract_state)
 
     def close(self) -> None:
         self._manager.close()

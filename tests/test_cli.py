@@ -139,3 +139,31 @@ def test_wide_block_raises_the_env_count_and_keeps_the_train_ratio():
     wide = parse_args(["--env=blind_cube", "--configs=wide"])
     assert (plain.run.num_envs, wide.run.num_envs) == (4, 256)
     assert wide.run.train_ratio == plain.run.train_ratio == 16
+
+
+def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
+    """``python -m experiments.run --env=blind_cube`` at debug size: the MJX Shadow Hand through
+    prefill, one chunk of scaffolder updates, two evaluations with their videos, and a
+    checkpoint (the hand's mjx.Data holds zero-size arrays, which orbax cannot write as such).
+    A reset bank of 8 settled states and 25-step episodes keep settling and evaluation short on
+    CPU."""
+    logdir = tmp_path / "cube"
+    steps = 78   # debug: prefill of 46 env steps, then one chunk of 32
+    result = run_cli("--env=blind_cube", "--configs=debug", f"--steps={steps}",
+                     "--task.reset_bank_size=8", "--task.episode_length=25",
+                     f"--logdir={logdir}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    config = yaml.safe_load((logdir / "config.yaml").read_text())
+    assert (config["env"], config["method"], config["size"]) == ("blind_cube", "scaffolder",
+                                                                 "debug")
+    assert config["task"]["episode_length"] == 25
+    metrics = read_jsonl(logdir / "metrics.jsonl")
+    assert metrics[-1]["step"] == steps and metrics[-1]["counters/updates"] == 32
+    assert {"loss/dec_touch", "loss/full_dec_touch", "loss/full_actor"} <= set(metrics[-1])
+    scores = read_jsonl(logdir / "scores.jsonl")
+    assert sorted((s["step"], s["policy"]) for s in scores) == [
+        (0, "explore"), (0, "target"), (steps, "explore"), (steps, "target")]
+    assert all(0.0 <= s["score"] <= 1.0 for s in scores)
+    videos = sorted(p.name for p in (logdir / "videos").iterdir())
+    assert videos == [f"eval_target_{0:09d}.gif", f"eval_target_{steps:09d}.gif"]
+    assert (logdir / "checkpoints" / str(steps)).is_dir()
