@@ -51,6 +51,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax.extend import core as jex_core
 import numpy as np
 from flax import struct
 
@@ -408,11 +409,27 @@ def _iteration(setup: Setup, state: RunState, _) -> tuple[RunState, tuple[dict, 
     return state, jax.tree.map(lambda x: jnp.sum(x, axis=0), (stats, metrics))
 
 
+def _trace_once(fn, *args):
+    """``fn`` traced once at ``args``: (a function replaying that trace, its output shapes).
+
+    The chunk's loop needs the shapes of one iteration's outputs before it can start. Asking
+    ``jax.eval_shape`` for them would trace the iteration a second time, and tracing the hand
+    env and the update is a third of the time to the first chunk (CPU, blind_cube debug: 19 of
+    60 s). The replay binds the recorded primitives without running their Python again."""
+    closed, out_shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
+    replay_flat = jex_core.jaxpr_as_fun(closed)
+    out_tree = jax.tree.structure(out_shapes)
+
+    def replay(*call_args):
+        return jax.tree.unflatten(out_tree, replay_flat(*jax.tree.leaves(call_args)))
+
+    return replay, out_shapes
+
+
 def _chunk_one(setup: Setup, state: RunState, num_iters: jax.Array) -> tuple[RunState, dict]:
     """``num_iters`` iterations. The count is traced, so one compiled chunk serves every length
     (the host shortens the chunk that reaches the budget or an evaluation point)."""
-    iteration = functools.partial(_iteration, setup)
-    _, sums_shape = jax.eval_shape(iteration, state, None)
+    iteration, (_, sums_shape) = _trace_once(functools.partial(_iteration, setup), state, None)
     zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), sums_shape)
 
     def body(_, carry):

@@ -166,3 +166,20 @@ def test_resume_from_a_checkpoint_is_bit_identical(setup, compiled, straight_run
     for a, b in zip(resumed_leaves, straight_leaves):
         np.testing.assert_array_equal(a, b)
     checkpointer.close()
+
+
+def test_the_chunk_traces_one_iteration_once(setup, monkeypatch):
+    """Tracing the env step and the update is a large part of the time to the first chunk
+    (most of it for the hand): the chunk must not trace its iteration twice to learn the
+    shapes of its sums."""
+    calls = []
+    traced = loop._iteration
+
+    def counting(*args):
+        calls.append(1)
+        return traced(*args)
+
+    monkeypatch.setattr(loop, "_iteration", counting)
+    lowered = loop.make_train_chunk(setup).lower(loop.abstract_run_state(setup),
+                                                 loop.full_chunk(setup))
+    assert len(calls) == 1 and "while" in lowered.as_text()
