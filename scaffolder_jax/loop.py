@@ -185,7 +185,8 @@ def make_setup(task: core.Env, agent, run: RunConfig, batch_size: int,
     mesh = distributed.make_mesh(run.devices, run.env_devices, len(run.seeds), run.num_envs)
     return Setup(task=task, agent=agent, run=run, schedule=schedule,
                  train_env=core.wrap_for_training(task, run.num_envs),
-                 eval_env=core.wrap_for_training(task, run.eval_episodes), mesh=mesh)
+                 eval_env=core.wrap_for_training(task, run.eval_episodes * _eval_blocks(agent)),
+                 mesh=mesh)
 
 
 def _init_one(setup: Setup, key: jax.Array) -> RunState:
@@ -468,7 +469,7 @@ def _eval_rollout(setup: Setup, agent_state, key: jax.Array, env_step: jax.Array
     """``eval_episodes`` parallel envs, one episode each (the first one to end is kept).
     Returns per-episode score/return/length and, if ``record``, env 0's states over time."""
     env, agent = setup.eval_env, setup.agent
-    episodes = setup.run.eval_episodes
+    episodes = env.batch_shape[0]
     reset_key, key = jax.random.split(key)
     zeros = jnp.zeros((episodes,), jnp.float32)
     init = (env.reset(reset_key), agent.initial_carry(episodes), key,
@@ -504,14 +505,33 @@ def should_record(setup: Setup) -> bool:
     return bool(setup.run.video and setup.task.can_render)
 
 
+def _eval_blocks(agent) -> int:
+    """Blocks of ``eval_episodes`` eval envs: one per evaluated policy when they share one
+    rollout. Guided observability evaluates π⁻ with the privileged keys dropped, which a
+    per-env policy mask cannot express, so there each policy keeps a rollout of its own."""
+    return 2 if agent.has_explore_policy and not getattr(agent, "guided", False) else 1
+
+
 def _evaluate_one(setup: Setup, agent_state, key, env_step):
+    """Both policies in one rollout where they can share it (see ``_eval_blocks``): π⁻ on the
+    first ``eval_episodes`` envs, π⁺ on the rest. The env step and the agent are then traced
+    and compiled once, not once per policy: for the hand that halves the evaluation's share of
+    the time to the first chunk."""
+    policies, episodes = eval_policies(setup), setup.run.eval_episodes
+    record = should_record(setup)
+    if _eval_blocks(setup.agent) == 2:
+        use_explore = jnp.arange(2 * episodes) >= episodes
+        result, frames = _eval_rollout(setup, agent_state, key, env_step, use_explore, record)
+        split = {"target": slice(0, episodes), "explore": slice(episodes, None)}
+        return {policy: {k: v[split[policy]] for k, v in result.items()}
+                for policy in policies}, (frames if record else None)
     results, frames = {}, None
-    for index, policy in enumerate(eval_policies(setup)):
-        record = should_record(setup) and policy == "target"
+    for index, policy in enumerate(policies):
         agent_policy = "eval" if policy == "target" else "explore"
+        record_this = record and policy == "target"
         results[policy], recorded = _eval_rollout(setup, agent_state, jax.random.fold_in(
-            key, index), env_step, agent_policy, record)
-        if record:
+            key, index), env_step, agent_policy, record_this)
+        if record_this:
             frames = recorded
     return results, frames
 

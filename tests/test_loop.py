@@ -5,6 +5,7 @@ One setup is compiled once for the whole module (chunk + prefill); every test re
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -183,3 +184,23 @@ def test_the_chunk_traces_one_iteration_once(setup, monkeypatch):
     lowered = loop.make_train_chunk(setup).lower(loop.abstract_run_state(setup),
                                                  loop.full_chunk(setup))
     assert len(calls) == 1 and "while" in lowered.as_text()
+
+
+def test_evaluation_runs_both_policies_in_one_rollout(setup, monkeypatch):
+    """pi- on the first eval_episodes envs, pi+ on the rest, and the results split back by
+    policy (the env step and the agent are then compiled once, not once per policy)."""
+    seen = {}
+
+    def rollout(setup_, agent_state, key, env_step, policy, record):
+        seen["policy"] = np.asarray(policy)
+        ids = jnp.arange(setup_.eval_env.batch_shape[0], dtype=jnp.float32)
+        return {"score": ids, "return": ids + 100, "length": ids}, ("frames", "visible")
+
+    monkeypatch.setattr(loop, "_eval_rollout", rollout)
+    results, _ = loop._evaluate_one(setup, None, jax.random.key(0), 0)
+    episodes = setup.run.eval_episodes
+    np.testing.assert_array_equal(seen["policy"], [False] * episodes + [True] * episodes)
+    np.testing.assert_array_equal(results["target"]["score"], np.arange(episodes))
+    np.testing.assert_array_equal(results["explore"]["score"], np.arange(episodes, 2 * episodes))
+    np.testing.assert_array_equal(results["explore"]["return"],
+                                  100 + np.arange(episodes, 2 * episodes))
