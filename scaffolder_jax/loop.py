@@ -466,8 +466,9 @@ def full_chunk(setup: Setup) -> np.int32:
 
 def _eval_rollout(setup: Setup, agent_state, key: jax.Array, env_step: jax.Array, policy: str,
                   record: bool):
-    """``eval_episodes`` parallel envs, one episode each (the first one to end is kept).
-    Returns per-episode score/return/length and, if ``record``, env 0's states over time."""
+    """Every eval env (``eval_episodes`` per evaluated policy block) runs one episode (the first
+    one to end is kept); ``policy`` is a policy name or a per-env explore mask. Returns
+    per-episode score/return/length and, if ``record``, env 0's states over time."""
     env, agent = setup.eval_env, setup.agent
     episodes = env.batch_shape[0]
     reset_key, key = jax.random.split(key)
