@@ -57,56 +57,70 @@ together() {  # together SECONDS "NAME|COMMAND" ...: side by side behind one com
   tar -czf "$out/logs.tar.gz" -C /tmp logs
 }
 tp="python3 -m benchmarks.throughput --out $out"
+# Measurements that several stages share, as "NAME|COMMAND" items for `together`
+CUBE_LARGE="cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3"
+PICK_SMALL="pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2"
+SEEDS_1="seeds_1|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2"
+SEEDS_8="seeds_8|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=8 --num_envs=16 --chunk_steps=1024 --chunks=2"
+DREAMER_1="dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2"
+CUBE_LARGE_GRAPHS="cube_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3"
+HOST_LOOP="host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
+HAND_92="hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2"
+HAND_NONE="hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2"
+HAND_20="hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2"
+HAND_4096="hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2"
+RSSM_LARGE="rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large"
+RSSM_LARGE_GRAPHS="rssm_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python3 -m benchmarks.rssm_step --out $out --sizes large"
 case "${1:-envs}" in
   # The next lent session, three calls. Each starts its measurements side by side: they compile
   # in parallel, wait at a barrier until every one has compiled (clean timings: no compiler
   # competes with a timed part), then take turns on the card.
   train_side)  # issue 7: the throughput targets
     together ${SIDE_LIMIT:-520} \
-      "cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
-      "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2" \
-      "seeds_1|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
-      "seeds_8|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=8 --num_envs=16 --chunk_steps=1024 --chunks=2" \
-      "dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
+      "$CUBE_LARGE" \
+      "$PICK_SMALL" \
+      "$SEEDS_1" \
+      "$SEEDS_8" \
+      "$DREAMER_1" \
       "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
       "cube_large_unroll|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3 --agent.rssm.unroll=4 --agent.imag_unroll=3" \
-      "cube_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
-      "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
+      "$CUBE_LARGE_GRAPHS" \
+      "$HOST_LOOP"
     ;;
   train_core)  # issue 7's targets only, when the device time left holds one short call
     together ${SIDE_LIMIT:-440} \
-      "cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
-      "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2" \
-      "seeds_1|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
-      "seeds_8|$tp --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --seeds=8 --num_envs=16 --chunk_steps=1024 --chunks=2" \
-      "dreamer_1|$tp --env=blind_cube --method=dreamerv3 --size=small --train_ratio=16 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=2" \
-      "cube_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
-      "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
+      "$CUBE_LARGE" \
+      "$PICK_SMALL" \
+      "$SEEDS_1" \
+      "$SEEDS_8" \
+      "$DREAMER_1" \
+      "$CUBE_LARGE_GRAPHS" \
+      "$HOST_LOOP"
     ;;
   short)  # the numbers that decide issues 5 and 7 when one short call is all that is left:
     # the hand (touch rule, 256 and 4096 envs) and the RSSM floor with while loops as CUDA
     # graphs, then the two headline training runs with only each other compiling
     together ${ENVS_LIMIT:-160} \
-      "hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2" \
-      "hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2" \
+      "$HAND_92" \
+      "$HAND_NONE" \
       "hand_256|python3 -m benchmarks.hand_env --out $out --envs 256 --touch 92 --steps 25 --repeats 2" \
-      "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
-      "rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large" \
-      "rssm_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python3 -m benchmarks.rssm_step --out $out --sizes large"
+      "$HAND_4096" \
+      "$RSSM_LARGE" \
+      "$RSSM_LARGE_GRAPHS"
     mv "$out/logs.tar.gz" "$out/logs-envs.tar.gz"; rm -rf /tmp/logs
     [ "${TRAIN_LIMIT:-230}" = 0 ] || together ${TRAIN_LIMIT:-230} \
-      "cube_large|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3" \
-      "pick_small|$tp --env=blind_pick --method=scaffolder --size=small --train_ratio=512 --seeds=1 --num_envs=64 --chunk_steps=2048 --chunks=2"
+      "$CUBE_LARGE" \
+      "$PICK_SMALL"
     ;;
   envs_learn)  # issues 5 and 4 in one call, when two calls are all a session can get: the hand
     # (touch rule, 4096 envs) side by side behind the barrier, then the blind_nav runs
     together ${ENVS_LIMIT:-170} \
-      "hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2" \
-      "hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2" \
-      "hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2" \
-      "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
-      "rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large" \
-      "rssm_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python3 -m benchmarks.rssm_step --out $out --sizes large" \
+      "$HAND_92" \
+      "$HAND_NONE" \
+      "$HAND_20" \
+      "$HAND_4096" \
+      "$RSSM_LARGE" \
+      "$RSSM_LARGE_GRAPHS" \
       "rssm_large_nographs|env XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 -m benchmarks.rssm_step --out $out --sizes large"
     export LEARN_STEPS=${LEARN_STEPS:-8000} LEARN_EVAL=${LEARN_EVAL:-4000}
     echo "=== learn (limit ${LEARN_LIMIT:-385}s)"; learn_together "${LEARN_LIMIT:-385}"
@@ -115,10 +129,10 @@ case "${1:-envs}" in
     # one measurement per process, so the barrier makes every timing clean (the host loop's
     # second architecture compiles while it keeps its turn: SCAFFOLDER_BENCH_STICKY)
     together ${SIDE_LIMIT:-480} \
-      "hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2" \
-      "hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2" \
-      "hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2" \
-      "hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2" \
+      "$HAND_92" \
+      "$HAND_NONE" \
+      "$HAND_20" \
+      "$HAND_4096" \
       "hand_spread_rounds|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2 --spread" \
       "hand_spread_whole|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 92 --steps 25 --repeats 2 --spread --reset whole" \
       "arm_spread_rounds|python3 -m benchmarks.arm_env --out $out --tasks blind_pick --envs 1024 --steps 25 --repeats 2 --variants cameras --spread" \
@@ -127,7 +141,7 @@ case "${1:-envs}" in
       "rssm_small_4|python3 -m benchmarks.rssm_step --out $out --sizes small --unroll 4" \
       "rssm_large_1|python3 -m benchmarks.rssm_step --out $out --sizes large --unroll 1" \
       "rssm_large_4|python3 -m benchmarks.rssm_step --out $out --sizes large --unroll 4" \
-      "host_loop|env SCAFFOLDER_BENCH_STICKY=1 python3 -m benchmarks.host_loop --out $out --env=blind_cube --method=scaffolder --size=small --train_ratio=16 --num_envs=4 --seconds=15 --fused"
+      "$HOST_LOOP"
     ;;
   learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs)
     export LEARN_STEPS=${LEARN_STEPS:-8000} LEARN_EVAL=${LEARN_EVAL:-4000}

@@ -51,9 +51,9 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from jax.extend import core as jex_core
 import numpy as np
 from flax import struct
+from jax.extend import core as jex_core
 
 from envs_mjx import core
 from scaffolder_jax import distributed
@@ -464,8 +464,8 @@ def full_chunk(setup: Setup) -> np.int32:
 # --------------------------------------------------------------------------------------------
 
 
-def _eval_rollout(setup: Setup, agent_state, key: jax.Array, env_step: jax.Array, policy: str,
-                  record: bool):
+def _eval_rollout(setup: Setup, agent_state, key: jax.Array, env_step: jax.Array,
+                  policy: str | jax.Array, record: bool):
     """Every eval env (``eval_episodes`` per evaluated policy block) runs one episode (the first
     one to end is kept); ``policy`` is a policy name or a per-env explore mask. Returns
     per-episode score/return/length and, if ``record``, env 0's states over time."""
@@ -525,7 +525,7 @@ def _evaluate_one(setup: Setup, agent_state, key, env_step):
         result, frames = _eval_rollout(setup, agent_state, key, env_step, use_explore, record)
         split = {"target": slice(0, episodes), "explore": slice(episodes, None)}
         return {policy: {k: v[split[policy]] for k, v in result.items()}
-                for policy in policies}, (frames if record else None)
+                for policy in policies}, frames
     results, frames = {}, None
     for index, policy in enumerate(policies):
         agent_policy = "eval" if policy == "target" else "explore"
