@@ -468,7 +468,8 @@ def _eval_rollout(setup: Setup, agent_state, key: jax.Array, env_step: jax.Array
                   policy: str | jax.Array, record: bool):
     """Every eval env (``eval_episodes`` per evaluated policy block) runs one episode (the first
     one to end is kept); ``policy`` is a policy name or a per-env explore mask. Returns
-    per-episode score/return/length and, if ``record``, env 0's states over time."""
+    per-episode score/return/length and, if ``record``, env 0's states over time with their
+    visibility mask (else None)."""
     env, agent = setup.eval_env, setup.agent
     episodes = env.batch_shape[0]
     reset_key, key = jax.random.split(key)
@@ -494,7 +495,7 @@ def _eval_rollout(setup: Setup, agent_state, key: jax.Array, env_step: jax.Array
     # episode_length steps end every episode (truncation at the latest).
     (_, _, _, _, result), (frames, visible) = jax.lax.scan(step, init, None,
                                                            length=env.episode_length)
-    return result, (frames, visible)
+    return result, (frames, visible) if record else None
 
 
 def eval_policies(setup: Setup) -> tuple[str, ...]:

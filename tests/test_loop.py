@@ -4,6 +4,8 @@ train ratio, replay contents, per-env pi+/pi- alternation, the seed axis and exa
 One setup is compiled once for the whole module (chunk + prefill); every test reuses it.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -204,3 +206,22 @@ def test_evaluation_runs_both_policies_in_one_rollout(setup, monkeypatch):
     np.testing.assert_array_equal(results["explore"]["score"], np.arange(episodes, 2 * episodes))
     np.testing.assert_array_equal(results["explore"]["return"],
                                   100 + np.arange(episodes, 2 * episodes))
+
+
+def test_evaluation_returns_frames_only_when_recording(setup, monkeypatch):
+    """Without videos the evaluation hands back no frames (the loop then renders nothing);
+    with them, env 0's states and a visibility mask over the episode. (blind_nav cannot
+    render, so recording is switched on by hand: the rollout only records states.)"""
+
+    def frames_of(record):
+        monkeypatch.setattr(loop, "should_record", lambda _: record)
+        agent_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
+                                   loop.abstract_run_state(setup).agent)  # one seed
+        _, frames = jax.eval_shape(functools.partial(loop._evaluate_one, setup), agent_state,
+                                   jax.random.key(0), 0)
+        return frames
+
+    assert frames_of(False) is None
+    states, visible = frames_of(True)
+    assert visible.shape == (setup.eval_env.episode_length,)
+    assert all(x.shape[0] == setup.eval_env.episode_length for x in jax.tree.leaves(states))
