@@ -19,8 +19,14 @@ dtype, bfloat16 by default) is timed on
   ``lax.scan`` of H (15) steps, the length of a rollout;
 
 each forward only (outputs of every step kept, as training keeps them) and forward+backward
-(gradient of the summed outputs with respect to the params and the per-step float inputs:
-actions, and embeddings for obs_step). Each scan is AOT-compiled, run once, then timed
+(gradient of the summed outputs), each differentiated as the update differentiates it:
+obs_step with respect to the params and the per-step float inputs (actions, embeddings), as the
+world-model loss does; img_step with respect to the per-step actions only, as a backprop
+actor's loss does (it trains the actor alone: the cotangent runs back through every imagined
+RSSM step, but the RSSM's weights get no gradient, so the backward pass has no weight-gradient
+matmuls). A REINFORCE actor (discrete actions) differentiates no imagined state at all, so for
+those tasks the img part of the floor is img_step's forward time and the floor below is an
+upper bound. Each scan is AOT-compiled, run once, then timed
 ``--repeats`` times (``block_until_ready``); the median divided by the scan length is the step
 time. Actions come in as inputs, so the actor MLP between imagined steps is not part of the
 floor.
@@ -132,13 +138,14 @@ def img_scan(rssm: rssm_lib.RSSM, unroll: int = 1):
     return run
 
 
-def forward_backward(run):
-    """Gradient of the summed per-step outputs w.r.t. the params and the float inputs."""
+def forward_backward(run, with_params: bool):
+    """Gradient of the summed per-step outputs w.r.t. the per-step float inputs, and the params
+    if ``with_params`` (the world-model loss trains the RSSM; an actor loss does not)."""
     def loss(params, start, floats, rest):
         _, outputs = run(params, start, floats, rest)
         return sum(jnp.sum(leaf.astype(f32)) for leaf in jax.tree.leaves(outputs))
 
-    return jax.grad(loss, argnums=(0, 2))
+    return jax.grad(loss, argnums=(0, 2) if with_params else 2)
 
 
 def compile_scan(fn, args: tuple) -> tuple[Any, float]:
@@ -167,14 +174,15 @@ def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: i
     rssm = make_rssm(config)
     params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), action_size, embed_size)
     batch, length, horizon = config.batch_size, config.batch_length, config.imag_horizon
-    cases = {"obs": (obs_scan(rssm, unroll), batch, length, embed_size),
-             "img": (img_scan(rssm, unroll), batch * length, horizon, None)}
+    # (scan, batch, steps, embed size, whether the update differentiates the RSSM's params)
+    cases = {"obs": (obs_scan(rssm, unroll), batch, length, embed_size, True),
+             "img": (img_scan(rssm, unroll), batch * length, horizon, None, False)}
     timed, compile_s = [], 0.0
-    for name, (run, width, steps, embed) in cases.items():
+    for name, (run, width, steps, embed, with_params) in cases.items():
         floats, rest = step_inputs(rssm, jax.random.PRNGKey(1), steps, width, action_size, embed)
         start = rssm_lib.initial_state(rssm, params, (width,))
         args = (params, start, floats, rest)
-        for suffix, fn in (("", run), ("_fwdbwd", forward_backward(run))):
+        for suffix, fn in (("", run), ("_fwdbwd", forward_backward(run, with_params))):
             compiled, compiled_in = compile_scan(fn, args)
             gflop = flops.count_flops(fn, *args) / steps / 1e9
             timed.append((f"{name}_step{suffix}", compiled, args, steps, gflop))

@@ -90,10 +90,17 @@ class Actor:
         return dists.normal_entropy(dist["std"])
 
     def policy(self, params):
-        """``(traj_parts, noise) -> (action, dist)`` acting on sg(state) (spec §3.4)."""
+        """``(traj_parts, noise) -> (action, dist)`` acting on sg(state) (spec §3.4).
+
+        A REINFORCE actor's action is stop-gradiented: its loss reaches the actor only through
+        log π(sg(a) | sg(s)), so the straight-through sample's gradient could only feed the
+        imagined dynamics, whose states no loss differentiates. Without the stop, autodiff
+        still runs the whole backward pass through every imagined RSSM step (NLI: both GRUs,
+        the embed head and the target posterior) to produce zeros."""
         def act(parts, noise):
             dist = self.dist(params, sg(state_input(parts, self.inputs)))
-            return self.sample(dist, noise), dist
+            action = self.sample(dist, noise)
+            return (sg(action) if self.grad == "reinforce" else action), dist
         return act
 
 

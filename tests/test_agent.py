@@ -413,6 +413,34 @@ def test_backprop_actor_loss_flows_through_nli_but_updates_only_the_actor():
     assert updated == {"actor"}
 
 
+def _rollout_state_tangent(agent):
+    """Largest tangent of NLI's imagined states w.r.t. π⁻'s params (a random direction)."""
+    ts = compile_cpu(agent.init, jax.random.PRNGKey(0))(jax.random.PRNGKey(0))
+    params, n = ts.params, 4
+    start = rssm_lib.initial_state(agent.wm.rssm, params["wm"]["rssm"], (n,))
+    shapes = agent.update_noise_shapes(1, n)
+    noise = dists.uniform_noise(jax.random.PRNGKey(2), {k[5:]: v for k, v in shapes.items()
+                                                        if k.startswith("imag/")})
+
+    def states(actor_params):
+        traj, _, _ = imagine_lib.imagine_nested(
+            agent.wm, params["wm"], agent.full_wm, params["full_wm"], agent.actor, actor_params,
+            start, jax.tree.map(jnp.copy, start), jnp.zeros(n, bool), H, noise, 0.99)
+        return traj["deter"], traj["full_deter"]
+
+    direction = jax.tree.map(jnp.ones_like, params["actor"])
+    tangents = jax.jit(lambda p: jax.jvp(states, (p,), (direction,))[1])(params["actor"])
+    return max(float(np.abs(np.asarray(t)).max()) for t in tangents)
+
+
+def test_reinforce_rollout_states_carry_no_actor_tangent():
+    """A REINFORCE actor's loss never differentiates the imagined states, so they must not
+    depend differentiably on its params (else autodiff runs a backward pass through every
+    imagined RSSM step for nothing); a backprop actor's gradient needs exactly that path."""
+    assert _rollout_state_tangent(make_agent("scaffolder", "bumps_2d")) == 0.0
+    assert _rollout_state_tangent(make_agent("scaffolder", "car_flag")) > 0.0
+
+
 def _actor_grads_and_step(agent):
     """Gradient of π⁻'s loss w.r.t. every param, and which params π⁻'s update step changes."""
     ts = compile_cpu(agent.init, jax.random.PRNGKey(0))(jax.random.PRNGKey(0))

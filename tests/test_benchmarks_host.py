@@ -186,8 +186,11 @@ def test_rssm_step_debug_records(tmp_path):
             assert record[f"{key}_us"] > 0
             assert record[f"{key}_tflops"] == pytest.approx(
                 record[f"{key}_gflop"] / record[f"{key}_us"] * 1e-3)
-        # the GRU's matmuls dominate; the backward pass costs about twice the forward
-        assert 2.0 < record["img_step_fwdbwd_gflop"] / record["img_step_gflop"] < 3.2
+        # the matmuls' backward: the input gradient (one forward's cost) and, where the
+        # update trains the RSSM (the world-model loss's obs_step), the weight gradient (one
+        # more); imagination under an actor loss has no weight gradients
+        assert 2.4 < record["obs_step_fwdbwd_gflop"] / record["obs_step_gflop"] < 3.05
+        assert 1.8 < record["img_step_fwdbwd_gflop"] / record["img_step_gflop"] < 2.05
         # img_step at B*T: the GRU and the prior MLP, 2·M·N·K each (no embed input)
         latent, units = size.stoch * size.classes, size.rssm_units
         img = 2 * 1024 * ((latent + rssm_step.DEFAULT_ACTION_SIZE) * units

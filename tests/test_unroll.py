@@ -234,10 +234,11 @@ def test_dotted_overrides_parse_unroll_as_int(capsys):
 def test_rssm_step_scans_take_the_unroll(cells):
     """The timed scans (forward and forward+backward) unroll as asked; traced, not compiled."""
     rssm, params = cells[0]
-    for scan, embed in ((rssm_step.obs_scan, EMBED), (rssm_step.img_scan, None)):
+    for scan, embed, with_params in ((rssm_step.obs_scan, EMBED, True),
+                                     (rssm_step.img_scan, None, False)):
         floats, rest = rssm_step.step_inputs(rssm, jax.random.PRNGKey(0), 5, 2, ACTION, embed)
         args = (params, rssm_lib.initial_state(rssm, params, (2,)), floats, rest)
-        for fn in (scan(rssm, 4), rssm_step.forward_backward(scan(rssm, 4))):
+        for fn in (scan(rssm, 4), rssm_step.forward_backward(scan(rssm, 4), with_params)):
             scans = scans_in(jax.make_jaxpr(fn)(*args))
             assert scans and {unroll for _, unroll, _ in scans} == {4}, scans
 
