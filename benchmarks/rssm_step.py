@@ -1,7 +1,8 @@
 """The latency floor of one update: the time of one RSSM ``obs_step`` and one ``img_step``.
 
     python -m benchmarks.rssm_step [--sizes debug,xsmall,small,medium,large,xlarge]
-        [--methods scaffolder,dreamerv3] [--unroll 1,2,4,8] [--repeats 20]
+        [--methods scaffolder,dreamerv3] [--unroll 1,2,4,8] [--hoist_weight_grads false,true]
+        [--repeats 20]
         [--precision bfloat16] [--out DIR]
 
 One update is sequential in time however wide the card is: the world-model loss observes T steps
@@ -13,8 +14,9 @@ the measured update (benchmarks.throughput, benchmarks.host_loop) can be read ag
 For every model size (config.SIZES) the RSSM module the agent builds (same config, same compute
 dtype, bfloat16 by default) is timed on
 
-- ``obs_step`` (reset on is_first, GRU, prior and posterior) at the training batch B (16), as a
-  jitted ``lax.scan`` of T (64) steps, the length of the world model's observe scan;
+- ``obs_step`` (reset on is_first, GRU and posterior in the scan; the prior after it, on all
+  T x B deters at once) at the training batch B (16): ``rssm.observe`` of T (64) steps, exactly
+  the world model's observe, its time divided by T;
 - ``img_step`` (GRU and prior sample) at B*T (1024) imagination starts, as a jitted
   ``lax.scan`` of H (15) steps, the length of a rollout;
 
@@ -41,13 +43,18 @@ matrix units.
 On a GPU each scan iteration costs loop overhead on top of its small kernels, so the floor per
 unroll factor shows how much of the step time that overhead is; compile time grows with k.
 
+``--hoist_weight_grads`` (a comma list of false/true, default as configured) repeats every
+measurement with the observe scan's weight gradients inside its backward loop (false: plain
+autodiff) or after it (true: ``rssm.hoist_weight_grads``, one matmul per kernel over all T·B
+rows). Only obs_step's forward+backward differs between the two.
+
 Rollouts per update: 2 for presets with pi+ (scaffolder: pi+ in the scaffolded WM and NLI for
 pi-), else 1 (dreamerv3). NLI's two GRU steps per imagined step (scaffolded prior, target
 posterior) are independent and count once; the embed head and the target posterior that follow
 the scaffolded step are not included, so the floor stays a lower bound. Scaffolder's observe
 scans both world models jointly, also counted once.
 
-Records (one per size, unroll factor and method, ``"bench": "rssm_step"``) go to
+Records (one per size, unroll factor, hoisting choice and method, ``"bench": "rssm_step"``) go to
 ``<out>/<date>-<card>.jsonl``.
 """
 
@@ -71,7 +78,7 @@ from scaffolder_jax.world_model import compute_dtype
 
 f32 = jnp.float32
 DEFAULT_ACTION_SIZE = 20   # the Shadow Hand's actuators (blind_cube, blind_pen)
-TABLE_COLUMNS = ["size", "unroll", "method", "obs_step_us", "obs_step_fwdbwd_us", "img_step_us",
+TABLE_COLUMNS = ["size", "unroll", "hoist_weight_grads", "method", "obs_step_us", "obs_step_fwdbwd_us", "img_step_us",
                  "img_step_fwdbwd_us", "sequential_steps_per_update", "floor_update_ms",
                  "floor_updates_per_s"]
 
@@ -82,10 +89,14 @@ def imag_rollouts(method: config_lib.MethodConfig) -> int:
     return 1 + int(has_explore)
 
 
-def agent_config(size: str, method: str, precision: str | None) -> config_lib.AgentConfig:
+def agent_config(size: str, method: str, precision: str | None,
+                 hoist_weight_grads: bool | None = None) -> config_lib.AgentConfig:
     config = config_lib.make_agent_config(method, size)
     if precision is not None:
         config = config_lib.apply_overrides(config, {"precision": precision})
+    if hoist_weight_grads is not None:
+        config = config_lib.apply_overrides(config,
+                                            {"rssm.hoist_weight_grads": hoist_weight_grads})
     return config
 
 
@@ -115,14 +126,16 @@ def step_inputs(rssm: rssm_lib.RSSM, key, steps: int, batch: int, action_size: i
     return floats, rest
 
 
-def obs_scan(rssm: rssm_lib.RSSM, unroll: int = 1):
+def obs_scan(rssm: rssm_lib.RSSM, unroll: int = 1, hoist_weight_grads: bool = False):
+    """``rssm.observe`` of one cell, exactly as the world-model loss runs it (the prior hoisted
+    out of the scan onto all T x B deters); inputs time-major like ``img_scan``'s."""
     def run(params, start, floats, rest):
-        def step(state, x):
-            post, prior_logit = rssm_lib.obs_step(rssm, params, state, x["action"], x["embed"],
-                                                  x["is_first"], x["noise"])
-            return post, (post, prior_logit)
-
-        return jax.lax.scan(step, start, {**floats, **rest}, unroll=unroll)
+        swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, B, ...) -> (B, T, ...)
+        [outputs] = rssm_lib.observe([(rssm, params)], [swap(floats["embed"])],
+                                     swap(floats["action"]), swap(rest["is_first"]),
+                                     [swap(rest["noise"])], [start], unroll=unroll,
+                                     hoist_weight_grads=hoist_weight_grads)
+        return None, outputs
 
     return run
 
@@ -169,13 +182,15 @@ def time_compiled(compiled, args: tuple, repeats: int) -> float:
 def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: int,
                  repeats: int, unroll: int = 1) -> dict:
     """Per-step microseconds of obs_step (batch B, T steps) and img_step (B*T, H steps), both
-    scans unrolling ``unroll`` steps per loop iteration. All four scans compile first, then are
+    scans unrolling ``unroll`` steps per loop iteration, the observe scan's weight gradients
+    placed as ``config.rssm.hoist_weight_grads`` says. All four scans compile first, then are
     timed in one device turn (benchmarks.common.device_turn)."""
     rssm = make_rssm(config)
     params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), action_size, embed_size)
     batch, length, horizon = config.batch_size, config.batch_length, config.imag_horizon
     # (scan, batch, steps, embed size, whether the update differentiates the RSSM's params)
-    cases = {"obs": (obs_scan(rssm, unroll), batch, length, embed_size, True),
+    hoist = config.rssm.hoist_weight_grads
+    cases = {"obs": (obs_scan(rssm, unroll, hoist), batch, length, embed_size, True),
              "img": (img_scan(rssm, unroll), batch * length, horizon, None, False)}
     timed, compile_s = [], 0.0
     for name, (run, width, steps, embed, with_params) in cases.items():
@@ -225,6 +240,19 @@ def _unrolls(text: str, parser) -> list[int]:
     return unrolls
 
 
+def _hoists(text: str | None, parser) -> list[bool | None]:
+    """``--hoist_weight_grads`` as distinct booleans in the order given; [None] (as configured)
+    when absent."""
+    if text is None:
+        return [None]
+    items = [item.lower() for item in text.replace(" ", ",").split(",") if item]
+    values = {"false": False, "true": True}
+    if not items or any(item not in values for item in items) or len(set(items)) != len(items):
+        parser.error(f"--hoist_weight_grads: need a comma list of distinct false/true, got "
+                     f"{text!r}")
+    return [values[item] for item in items]
+
+
 def _choices(text: str, valid, what: str, parser) -> list[str]:
     chosen = [item for item in text.replace(" ", ",").split(",") if item]
     unknown = [item for item in chosen if item not in valid]
@@ -242,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="presets whose floor to report (the RSSM timings are shared)")
     parser.add_argument("--unroll", default="1",
                         help="comma list of lax.scan unroll factors to time (both scans)")
+    parser.add_argument("--hoist_weight_grads",
+                        help="comma list of false,true (default: as configured)")
     parser.add_argument("--precision", choices=["bfloat16", "float32"],
                         help="default: as configured (bfloat16)")
     parser.add_argument("--action_size", type=int, default=DEFAULT_ACTION_SIZE)
@@ -258,19 +288,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
     sizes = _choices(args.sizes, list(config_lib.SIZES), "sizes", parser)
     methods = _choices(args.methods, list(config_lib.METHODS), "methods", parser)
     unrolls = _unrolls(args.unroll, parser)
+    hoists = _hoists(args.hoist_weight_grads, parser)
     if args.repeats < 1 or args.action_size < 1 or (args.embed_size or 1) < 1:
         parser.error("--repeats, --action_size and --embed_size must be >= 1")
     path, records = common.results_path(args.out), []
     command = common.command_line(argv, "benchmarks.rssm_step")
-    for size, unroll in itertools.product(sizes, unrolls):
-        config = agent_config(size, methods[0], args.precision)
+    for size, unroll, hoist in itertools.product(sizes, unrolls, hoists):
+        config = agent_config(size, methods[0], args.precision, hoist)
         embed_size = args.embed_size or config.encoder.mlp_units
         times = measure_size(config, args.action_size, embed_size, args.repeats, unroll)
         r = config.rssm
         for method in methods:
-            method_config = agent_config(size, method, args.precision)
+            method_config = agent_config(size, method, args.precision, hoist)
             record = {"date": common.utc_date(), "card": common.card_name(),
                       "bench": "rssm_step", "size": size, "method": method, "unroll": unroll,
+                      "hoist_weight_grads": config.rssm.hoist_weight_grads,
                       "precision": config.precision, "deter": r.deter, "units": r.units,
                       "stoch": r.stoch, "classes": r.classes, "action_size": args.action_size,
                       "embed_size": embed_size, **times, **floor(method_config, times),
@@ -279,7 +311,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                       "xla_flags": os.environ.get("XLA_FLAGS", "")}
             common.append_record(record, path)
             records.append(record)
-        print(f"{size} (unroll {unroll}): obs_step {times['obs_step_fwdbwd_us']:.1f} us, "
+        print(f"{size} (unroll {unroll}, hoist {config.rssm.hoist_weight_grads}): obs_step {times['obs_step_fwdbwd_us']:.1f} us, "
               f"img_step {times['img_step_fwdbwd_us']:.1f} us (fwd+bwd)", file=sys.stderr,
               flush=True)
     print(common.markdown_table(records, TABLE_COLUMNS))

@@ -249,7 +249,8 @@ class Agent:
             embeds.append(self.full_wm.encode(model_params["full_wm"], data["obs"]))
             cells.append(self.full_wm.cell(model_params["full_wm"]))
         outs = rssm_lib.observe(cells, embeds, data["prev_action"], data["is_first"],
-                                noises[:len(cells)], unroll=self.config.rssm.unroll)
+                                noises[:len(cells)], unroll=self.config.rssm.unroll,
+                                hoist_weight_grads=self.config.rssm.hoist_weight_grads)
         post, prior_logit = outs[0]
         losses = self.wm.losses(wm_params, data, post, prior_logit, priv_keep)
         total, metrics = _weighted_total(losses, self.wm.loss_scales(), "loss/")

@@ -42,9 +42,16 @@ class RSSMConfig:
     # Unroll factor of the observe scan over the batch length T (the world-model loss); the
     # imagination scans over H use AgentConfig.imag_unroll. See validate_unroll.
     unroll: int = 1
+    # Take the observe scan's weight gradients out of its backward loop: one matmul per kernel
+    # over all T·B rows after the loop instead of T accumulations of every weight inside it
+    # (rssm._hoisted_posterior_scan). Same gradients up to float rounding.
+    hoist_weight_grads: bool = False
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
         validate_unroll("rssm.unroll", self.unroll)
+        if not isinstance(self.hoist_weight_grads, bool):
+            raise ValueError(f"invalid config: rssm.hoist_weight_grads must be true or false, "
+                             f"got {self.hoist_weight_grads!r}")
 
 
 @dataclasses.dataclass(frozen=True)

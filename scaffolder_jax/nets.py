@@ -74,6 +74,14 @@ def layer_norm(x, dtype: DType, name: str | None = None):
 # --------------------------------------------------------------------------------------------
 
 
+# Collections through which rssm.observe takes a scan's weight gradients out of its loop: a
+# Dense records its matmul input in MATMUL_INPUTS and adds a zero probe from MATMUL_PROBES to
+# its matmul output (so the probe's gradient is that output's cotangent). Both are no-ops
+# unless the caller passes those collections to ``apply``.
+MATMUL_INPUTS = "matmul_inputs"
+MATMUL_PROBES = "matmul_probes"
+
+
 class Dense(nn.Module):
     """x·W (+ b), then optional LayerNorm, then activation. Bias only without the norm."""
 
@@ -88,7 +96,12 @@ class Dense(nn.Module):
     def __call__(self, x):
         kernel = self.param("kernel", fan_avg_init(self.winit, self.outscale),
                             (x.shape[-1], self.units), f32)
-        x = jnp.dot(x.astype(self.dtype), kernel.astype(self.dtype))
+        x = x.astype(self.dtype)
+        if self.is_mutable_collection(MATMUL_INPUTS) and not self.is_initializing():
+            self.put_variable(MATMUL_INPUTS, "x", x)
+        y = jnp.dot(x, kernel.astype(self.dtype))
+        x = y + self.get_variable(MATMUL_PROBES, "y") if self.has_variable(MATMUL_PROBES,
+                                                                          "y") else y
         if self.norm:
             x = layer_norm(x, self.dtype, name="norm")
         else:

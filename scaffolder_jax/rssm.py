@@ -21,7 +21,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from scaffolder_jax import dists
+from scaffolder_jax import dists, nets
 from scaffolder_jax.nets import Dense
 
 f32 = jnp.float32
@@ -140,47 +140,158 @@ def post_step(rssm: RSSM, params, state: dict, action, embed, noise) -> dict:
     return {"deter": deter, "stoch": dists.onehot_sample(logit, noise), "logit": logit}
 
 
+def prior_logit(rssm: RSSM, params, deter) -> jax.Array:
+    """The prior's logits on h (any leading shape)."""
+    return rssm.apply({"params": params}, deter, method=RSSM.prior)
+
+
 def obs_step(rssm: RSSM, params, state: dict, action, embed, is_first, noise, init=None):
     """Reset on is_first, then one posterior step. Returns (post, prior_logit)."""
     state, action = reset_where_first(rssm, params, state, action, is_first, init)
-    variables = {"params": params}
-    deter = rssm.apply(variables, state, action, method=RSSM.sequence)
-    prior_logit = rssm.apply(variables, deter, method=RSSM.prior)
-    logit = rssm.apply(variables, deter, embed, method=RSSM.posterior)
-    post = {"deter": deter, "stoch": dists.onehot_sample(logit, noise), "logit": logit}
-    return post, prior_logit
+    post = post_step(rssm, params, state, action, embed, noise)
+    return post, prior_logit(rssm, params, post["deter"])
 
 
 def observe(cells: Sequence[tuple[RSSM, Any]], embeds: Sequence[jax.Array], actions, is_first,
             noises: Sequence[jax.Array], states: Sequence[dict] | None = None,
-            unroll: int = 1):
+            unroll: int = 1, hoist_weight_grads: bool = False):
     """Scan every cell jointly over time.
 
     embeds[i]: (B, T, E_i); actions: (B, T, A), the action each step consumes (a_{t−1});
     is_first: (B, T); noises[i]: (B, T, S, C) uniform noise of cell i's posterior samples;
     states: initial states (default: the learned initial state; index 0 is normally is_first
-    anyway); unroll: steps per scan iteration (config.RSSMConfig.unroll).
+    anyway); unroll: steps per scan iteration (config.RSSMConfig.unroll);
+    hoist_weight_grads: see :func:`_hoisted_posterior_scan` (config.RSSMConfig).
     Returns a list, per cell, of (posts, prior_logits) with a (B, T) leading shape.
+
+    The scan carries only what the recurrence needs: reset, GRU and posterior sample. The prior
+    reads h alone and feeds nothing back, so it runs once on all T x B deters after the scan:
+    two of the step's six dense layers (and their norms and unimix) leave the sequential loop,
+    forward and backward, and their weight gradients become one large matmul each instead of
+    T small ones accumulated step by step.
     """
     batch = is_first.shape[0]
     inits = [initial_state(rssm, params, (batch,)) for rssm, params in cells]
     if states is None:
         states = inits
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (B, T, ...) <-> (T, B, ...)
-
-    def step(carry, inputs):
-        embeds_t, action_t, first_t, noises_t = inputs
-        outs, new_carry = [], []
-        for i, (rssm, params) in enumerate(cells):
-            post, prior_logit = obs_step(rssm, params, carry[i], action_t, embeds_t[i],
-                                         first_t, noises_t[i], inits[i])
-            new_carry.append(post)
-            outs.append((post, prior_logit))
-        return new_carry, outs
-
     xs = ([swap(e) for e in embeds], swap(actions), swap(is_first), [swap(n) for n in noises])
-    _, outs = jax.lax.scan(step, list(states), xs, unroll=unroll)
-    return jax.tree.map(swap, outs)
+    modules, params = [rssm for rssm, _ in cells], [p for _, p in cells]
+    scan = _hoisted_posterior_scan if hoist_weight_grads else _posterior_scan
+    posts = scan(modules, unroll, params, inits, list(states), xs)
+    return [(jax.tree.map(swap, post), swap(prior_logit(rssm, p, post["deter"])))
+            for rssm, p, post in zip(modules, params, posts)]
+
+
+def _reset_post_step(rssm: RSSM, params, init: dict, state: dict, inputs: tuple,
+                     probes=None, record: bool = False):
+    """One observe step of one cell: reset on is_first, then :func:`post_step`. ``inputs``:
+    (embed, action, is_first, noise). With ``record``, also every matmul's input
+    ({layer: {"x": ...}}); ``probes`` (None, or {layer: {"y": zeros}}) are added to the matmul
+    outputs (nets.MATMUL_PROBES)."""
+    embed, action, is_first, noise = inputs
+    state, action = reset_where_first(rssm, params, state, action, is_first, init)
+    variables = {"params": params}
+    if probes is not None:
+        variables[nets.MATMUL_PROBES] = probes
+    mutable = [nets.MATMUL_INPUTS] if record else False
+    deter = rssm.apply(variables, state, action, method=RSSM.sequence, mutable=mutable)
+    deter, seq_inputs = deter if record else (deter, {})
+    logit = rssm.apply(variables, deter, embed, method=RSSM.posterior, mutable=mutable)
+    logit, post_inputs = logit if record else (logit, {})
+    post = {"deter": deter, "stoch": dists.onehot_sample(logit, noise), "logit": logit}
+    return post, {**seq_inputs.get(nets.MATMUL_INPUTS, {}),
+                  **post_inputs.get(nets.MATMUL_INPUTS, {})}
+
+
+def _cell_inputs(xs: tuple, i: int) -> tuple:
+    """Cell i's (embed, action, is_first, noise) from the scan's shared inputs."""
+    embeds, actions, is_first, noises = xs
+    return embeds[i], actions, is_first, noises[i]
+
+
+def _scan_posteriors(modules, unroll: int, params, inits, states, xs, probes=None,
+                     record: bool = False):
+    """The observe scan: per step and cell, reset on is_first and one posterior step. Returns
+    (posts, matmul inputs if ``record``), both per cell with a leading T axis."""
+    def step(carry, inputs):
+        xs_t, probes_t = inputs
+        posts, recorded = [], []
+        for i, rssm in enumerate(modules):
+            post, inputs_i = _reset_post_step(rssm, params[i], inits[i], carry[i],
+                                              _cell_inputs(xs_t, i),
+                                              None if probes_t is None else probes_t[i],
+                                              record)
+            posts.append(post)
+            recorded.append(inputs_i)
+        return posts, (posts, recorded)
+
+    _, (posts, recorded) = jax.lax.scan(step, states, (xs, probes), unroll=unroll)
+    return posts, recorded
+
+
+def _posterior_scan(modules, unroll: int, params, inits, states, xs):
+    return _scan_posteriors(modules, unroll, params, inits, states, xs)[0]
+
+
+def _with_kernels(params, kernels: dict):
+    """``params`` with the kernels of the layers in ``kernels`` replaced."""
+    return {name: ({**value, "kernel": kernels[name]} if name in kernels else value)
+            for name, value in params.items()}
+
+
+def _hoisted_posterior_scan(modules, unroll: int, params, inits, states, xs):
+    """The observe scan with its weight gradients taken out of the loop; same values.
+
+    Plain autodiff of a scan adds every step's weight gradient x_tᵀ·dy_t into a float32
+    accumulator the size of the weights, inside the backward loop: at the training batch
+    (B = 16) that read-modify-write of every weight, T times, costs more than the step's
+    matmuls. Here the backward loop differentiates the step with the matmul kernels held
+    constant, and zero probes added to the matmul outputs collect the per-step cotangents dy_t;
+    after the loop each kernel's gradient is one matmul over all T·B rows,
+    einsum(x, dy), with the matmul inputs x recorded by the forward loop. Norm scales, biases
+    and the learned initial state still accumulate in the loop (they are small).
+    """
+    def step_inputs(i: int, params, inits, states, xs) -> dict:
+        """Cell i's matmul inputs at one step (shapes only): {layer: {"x": (B, in)}}."""
+        first = jax.tree.map(lambda x: x[0], _cell_inputs(xs, i))
+        return jax.eval_shape(lambda: _reset_post_step(modules[i], params[i], inits[i],
+                                                       states[i], first, record=True)[1])
+
+    @jax.custom_vjp
+    def scan(params, inits, states, xs):
+        return _scan_posteriors(modules, unroll, params, inits, states, xs)[0]
+
+    def forward(params, inits, states, xs):
+        recorded = [step_inputs(i, params, inits, states, xs) for i in range(len(modules))]
+        steps = xs[1].shape[0]
+        # one zero probe per matmul output and step: (T, B, out) in the matmul's dtype
+        probes = [{name: {"y": jnp.zeros((steps,) + x["x"].shape[:-1]
+                                         + (p[name]["kernel"].shape[-1],), x["x"].dtype)}
+                   for name, x in rec.items()} for rec, p in zip(recorded, params)]
+        kernels = [{name: p[name]["kernel"] for name in rec} for p, rec in zip(params, recorded)]
+
+        def constant_kernels(params, inits, states, xs, probes):
+            # the kernels come from the closure, so the loop carries no gradient for them
+            params = [_with_kernels(p, k) for p, k in zip(params, kernels)]
+            return _scan_posteriors(modules, unroll, params, inits, states, xs, probes,
+                                    record=True)
+
+        posts, pullback, inputs = jax.vjp(constant_kernels, params, inits, states, xs, probes,
+                                          has_aux=True)
+        return posts, (pullback, inputs)
+
+    def backward(residuals, posts_cotangent):
+        pullback, inputs = residuals
+        params_ct, inits_ct, states_ct, xs_ct, probes_ct = pullback(posts_cotangent)
+        kernels_ct = [{name: jnp.einsum("tbi,tbo->io", inp[name]["x"], probe[name]["y"],
+                                        preferred_element_type=f32)
+                       for name in inp} for inp, probe in zip(inputs, probes_ct)]
+        params_ct = [_with_kernels(p, k) for p, k in zip(params_ct, kernels_ct)]
+        return params_ct, inits_ct, states_ct, xs_ct
+
+    scan.defvjp(forward, backward)
+    return scan(params, inits, states, xs)
 
 
 def imagine_noise_shapes(rssm: RSSM, batch: int, action_size: int, horizon: int) -> dict:

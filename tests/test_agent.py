@@ -104,8 +104,11 @@ PRESET_SPECS = {"scaffolder": "image", "dreamerv3": "image", "dreamerv3_privileg
                 "no_scaff_critic": "bumps_2d", "no_scaff_explore": "car_flag",
                 "no_scaff_repr": "car_flag"}
 assert set(PRESET_SPECS) == set(METHODS)
-# one preset runs at the default precision (bfloat16 compute, float32 params and losses)
-PRESET_OVERRIDES = {"informed_dreamer": {"precision": "bfloat16"}}
+# one preset runs at the default precision (bfloat16 compute, float32 params and losses);
+# scaffolder's observe takes its weight gradients out of the scan (rssm.hoist_weight_grads; the
+# loop tests run the default, and test_nets checks both give the same gradients)
+PRESET_OVERRIDES = {"informed_dreamer": {"precision": "bfloat16"},
+                    "scaffolder": {"rssm.hoist_weight_grads": True}}
 
 
 def actor_probe(agent, params, seed=0):

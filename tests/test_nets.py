@@ -214,6 +214,72 @@ def test_joint_observe_equals_separate_stepping(cell):
             np.testing.assert_allclose(joint[i][1][:, t], prior, rtol=1e-5, atol=1e-6)
 
 
+def _observe_inputs(batch, steps):
+    embeds = [jnp.asarray(RNG.normal(size=(batch, steps, EMBED)), jnp.float32) for _ in range(2)]
+    actions = jnp.asarray(RNG.uniform(-1, 1, size=(batch, steps, ACTION)), jnp.float32)
+    is_first = jnp.asarray(RNG.uniform(size=(batch, steps)) < 0.3).at[:, 0].set(True)
+    noises = [jnp.asarray(RNG.uniform(0.01, 0.99, size=(batch, steps, STOCH, CLASSES)),
+                          jnp.float32) for _ in range(2)]
+    return embeds, actions, is_first, noises
+
+
+def test_hoisted_weight_gradients_equal_plain_autodiff(cell):
+    """rssm.hoist_weight_grads changes where the observe scan's kernel gradients are summed
+    (one matmul after the loop, not T accumulations inside it), never what they are: every
+    gradient (kernels, norms, biases, the learned initial state, embeddings, actions) matches
+    plain autodiff, for two jointly scanned cells and vmapped over a seed axis."""
+    rssm, params = cell
+    other = jax.tree.map(lambda x: x * 0.7 + 0.1, params)
+    embeds, actions, is_first, noises = _observe_inputs(3, 6)
+    weights = [jnp.asarray(RNG.normal(size=(3, 6) + shape), jnp.float32)
+               for shape in ((DETER,), (STOCH, CLASSES))]
+
+    def loss(cell_params, embeds, actions, hoist):
+        outs = rssm_lib.observe([(rssm, p) for p in cell_params], embeds, actions, is_first,
+                                noises, hoist_weight_grads=hoist)
+        # every output the world-model loss reads: deter, stoch (straight-through), logits
+        return sum(jnp.sum(post["deter"] * weights[0])
+                   + jnp.sum((post["stoch"] + jnp.tanh(post["logit"]) + prior) * weights[1])
+                   for post, prior in outs)
+
+    def grads(hoist):
+        one_seed = jax.grad(lambda *a: loss(*a, hoist), argnums=(0, 1, 2))
+        seeds = jax.tree.map(lambda x, y: jnp.stack([x, y]), [params, other], [other, params])
+        return jax.jit(jax.vmap(one_seed, in_axes=(0, None, None)))(seeds, embeds, actions)
+
+    plain, hoisted = grads(False), grads(True)
+    kernels = [path for path, _ in jax.tree_util.tree_flatten_with_path(plain)[0]
+               if "kernel" in jax.tree_util.keystr(path)]
+    assert len(kernels) == 2 * 6  # both cells' six dense layers, prior included
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(plain)[0],
+                            jax.tree.leaves(hoisted)):
+        assert np.abs(np.asarray(a)).max() > 0, jax.tree_util.keystr(path)
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * np.abs(np.asarray(a)).max(),
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+def test_hoisted_observe_keeps_kernel_gradients_out_of_the_loop(cell):
+    """Plain autodiff's backward while loop carries the GRU kernel twice (the kernel itself,
+    for the input gradient, and its float32 gradient accumulator); the hoisted scan's loops
+    carry it once: its gradient is summed after the loop (the point of the option)."""
+    rssm, params = cell
+    embeds, actions, is_first, noises = _observe_inputs(2, 4)
+
+    def loop_carries(hoist):
+        def loss(p):
+            [(post, _)] = rssm_lib.observe([(rssm, p)], embeds[:1], actions, is_first,
+                                           noises[:1], hoist_weight_grads=hoist)
+            return jnp.sum(post["deter"])
+        return jax.jit(jax.grad(loss)).lower(params).as_text()
+
+    gru = params["gru"]["kernel"].shape
+    pattern = f"tensor<{gru[0]}x{gru[1]}xf32>"
+    def most_carried(hlo):
+        return max(line.count(pattern) for line in hlo.splitlines() if "stablehlo.while" in line)
+
+    assert (most_carried(loop_carries(False)), most_carried(loop_carries(True))) == (2, 1)
+
+
 def test_imagine_scan_equals_img_steps(cell):
     rssm, params = cell
     start = rssm_lib.initial_state(rssm, params, (3,))

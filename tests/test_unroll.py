@@ -62,25 +62,27 @@ def test_observe_unrolled_equals_rolled_with_gradients(cells):
     is_first = jnp.zeros((batch, steps), bool).at[:, 0].set(True).at[0, 5].set(True)
     noises = [uniform(k, (batch, steps, rssm.stoch, rssm.classes)) for k in keys[3:]]
 
-    def run(unroll, params, embeds, actions):
+    def run(unroll, hoist, params, embeds, actions):
         outs = rssm_lib.observe([(rssm, params[0]), (rssm, params[1])], embeds, actions,
-                                is_first, noises, unroll=unroll)
+                                is_first, noises, unroll=unroll, hoist_weight_grads=hoist)
         total = sum(jnp.sum(post["deter"] ** 2) + jnp.sum(post["logit"] * prior)
                     for post, prior in outs)
         return total, outs
 
     params = [p for _, p in cells]
     results = {}
-    for unroll in (1, 4):
-        fn = jax.jit(jax.value_and_grad(functools.partial(run, unroll), argnums=(0, 1, 2),
-                                        has_aux=True))
-        results[unroll] = fn(params, embeds, actions)
-    (_, outs), grads = results[4]
-    (_, outs_ref), grads_ref = results[1]
-    assert_trees_close(outs, outs_ref)
-    for post, post_ref in ((o[0], r[0]) for o, r in zip(outs, outs_ref)):
-        np.testing.assert_array_equal(post["stoch"], post_ref["stoch"])  # same samples
-    assert_trees_close(grads, grads_ref)
+    # unroll 4, also with the weight gradients hoisted out of the unrolled loop
+    for unroll, hoist in ((1, False), (4, False), (4, True)):
+        fn = jax.jit(jax.value_and_grad(functools.partial(run, unroll, hoist),
+                                        argnums=(0, 1, 2), has_aux=True))
+        results[unroll, hoist] = fn(params, embeds, actions)
+    (_, outs_ref), grads_ref = results[1, False]
+    for key in ((4, False), (4, True)):
+        (_, outs), grads = results[key]
+        assert_trees_close(outs, outs_ref)
+        for post, post_ref in ((o[0], r[0]) for o, r in zip(outs, outs_ref)):
+            np.testing.assert_array_equal(post["stoch"], post_ref["stoch"])  # same samples
+        assert_trees_close(grads, grads_ref)
 
 
 def test_imagine_unrolled_equals_rolled_with_gradients(cells):
@@ -262,8 +264,41 @@ def test_rssm_step_records_and_table_per_unroll(tmp_path, capsys, monkeypatch):
         for method in ("scaffolder", "dreamerv3")]
     assert records[2]["obs_step_fwdbwd_us"] == 40.0
     assert len(common.results_path(tmp_path).read_text().splitlines()) == len(records)
+    assert {r["hoist_weight_grads"] for r in records} == {False}  # as configured
     table = capsys.readouterr().out
-    assert "| size | unroll | method |" in table and "| debug | 4 | dreamerv3 |" in table
+    assert "| size | unroll | hoist_weight_grads | method |" in table
+    assert "| debug | 4 | False | dreamerv3 |" in table
+
+
+def test_rssm_step_times_each_weight_gradient_placement(tmp_path, monkeypatch):
+    """--hoist_weight_grads=false,true: one timing per choice, with the choice in the config
+    that is timed and in every record."""
+    timed = []
+
+    def fake_measure(config, action_size, embed_size, repeats, unroll=1):
+        timed.append(config.rssm.hoist_weight_grads)
+        return {f"{name}_step_{kind}": 10.0 for name in ("obs", "img")
+                for kind in ("us", "fwdbwd_us")}
+
+    monkeypatch.setattr(rssm_step, "measure_size", fake_measure)
+    records = rssm_step.main(["--sizes=debug", "--hoist_weight_grads=false,true",
+                              "--methods=dreamerv3", "--out", str(tmp_path)])
+    assert timed == [False, True]
+    assert [r["hoist_weight_grads"] for r in records] == [False, True]
+
+
+@pytest.mark.parametrize("text", ["yes", "true,true", ""])
+def test_rssm_step_rejects_bad_hoist_choices(text, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        rssm_step.main(["--sizes=debug", f"--hoist_weight_grads={text}"])
+    assert exit_info.value.code == 2 and "--hoist_weight_grads" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("value", [1, "true", None])
+def test_bad_hoist_weight_grads_is_rejected(value):
+    with pytest.raises(ValueError, match=r"rssm.hoist_weight_grads must be true or false"):
+        apply_overrides(make_agent_config("scaffolder", "debug"),
+                        {"rssm.hoist_weight_grads": value})
 
 
 @pytest.mark.parametrize("text", ["0", "1,x", "2,2", ""])
