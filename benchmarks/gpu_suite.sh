@@ -69,7 +69,8 @@ HAND_92="hand_92|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 9
 HAND_NONE="hand_none|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch none --steps 25 --repeats 2"
 HAND_20="hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 20 --steps 25 --repeats 2"
 HAND_4096="hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2"
-RSSM_LARGE="rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large"
+CUBE_LARGE_NOHOIST="cube_large_nohoist|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3 --agent.rssm.hoist_weight_grads=False"
+RSSM_LARGE="rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large --hoist_weight_grads false,true"
 RSSM_LARGE_GRAPHS="rssm_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python3 -m benchmarks.rssm_step --out $out --sizes large"
 case "${1:-envs}" in
   # The next lent session, three calls. Each starts its measurements side by side: they compile
@@ -87,14 +88,18 @@ case "${1:-envs}" in
       "$CUBE_LARGE_GRAPHS" \
       "$HOST_LOOP"
     ;;
-  train_core)  # issue 7's targets only, when the device time left holds one short call
+  train_core)  # issue 7's targets only, when the device time left holds one short call; the
+    # large run also with the observe scan's weight gradients inside its loop (plain autodiff),
+    # and the RSSM floor both ways (rssm.hoist_weight_grads: on by default from CPU timings;
+    # the GPU's numbers decide)
     together ${SIDE_LIMIT:-440} \
       "$CUBE_LARGE" \
+      "$CUBE_LARGE_NOHOIST" \
       "$PICK_SMALL" \
       "$SEEDS_1" \
       "$SEEDS_8" \
       "$DREAMER_1" \
-      "$CUBE_LARGE_GRAPHS" \
+      "$RSSM_LARGE" \
       "$HOST_LOOP"
     ;;
   short)  # the numbers that decide issues 5 and 7 when one short call is all that is left:

@@ -105,10 +105,11 @@ PRESET_SPECS = {"scaffolder": "image", "dreamerv3": "image", "dreamerv3_privileg
                 "no_scaff_repr": "car_flag"}
 assert set(PRESET_SPECS) == set(METHODS)
 # one preset runs at the default precision (bfloat16 compute, float32 params and losses);
-# scaffolder's observe takes its weight gradients out of the scan (rssm.hoist_weight_grads; the
-# loop tests run the default, and test_nets checks both give the same gradients)
+# scaffolder's observe keeps its weight gradients in the scan (rssm.hoist_weight_grads off:
+# plain autodiff; every other test runs the default, and test_nets checks both give the same
+# gradients)
 PRESET_OVERRIDES = {"informed_dreamer": {"precision": "bfloat16"},
-                    "scaffolder": {"rssm.hoist_weight_grads": True}}
+                    "scaffolder": {"rssm.hoist_weight_grads": False}}
 
 
 def actor_probe(agent, params, seed=0):

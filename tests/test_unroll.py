@@ -264,10 +264,10 @@ def test_rssm_step_records_and_table_per_unroll(tmp_path, capsys, monkeypatch):
         for method in ("scaffolder", "dreamerv3")]
     assert records[2]["obs_step_fwdbwd_us"] == 40.0
     assert len(common.results_path(tmp_path).read_text().splitlines()) == len(records)
-    assert {r["hoist_weight_grads"] for r in records} == {False}  # as configured
+    assert {r["hoist_weight_grads"] for r in records} == {True}  # as configured
     table = capsys.readouterr().out
     assert "| size | unroll | hoist_weight_grads | method |" in table
-    assert "| debug | 4 | False | dreamerv3 |" in table
+    assert "| debug | 4 | True | dreamerv3 |" in table
 
 
 def test_rssm_step_times_each_weight_gradient_placement(tmp_path, monkeypatch):
