@@ -93,13 +93,19 @@ class Dense(nn.Module):
     dtype: DType = f32
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, extra=None):
+        """``extra``: float32 (..., units), the matmul's share from input rows this call does
+        not see (computed elsewhere), added before the norm."""
         kernel = self.param("kernel", fan_avg_init(self.winit, self.outscale),
                             (x.shape[-1], self.units), f32)
         x = x.astype(self.dtype)
         if self.is_mutable_collection(MATMUL_INPUTS) and not self.is_initializing():
             self.put_variable(MATMUL_INPUTS, "x", x)
-        y = jnp.dot(x, kernel.astype(self.dtype))
+        if extra is None:
+            y = jnp.dot(x, kernel.astype(self.dtype))
+        else:
+            y = (jnp.dot(x, kernel.astype(self.dtype), preferred_element_type=f32)
+                 + extra).astype(self.dtype)
         x = y + self.get_variable(MATMUL_PROBES, "y") if self.has_variable(MATMUL_PROBES,
                                                                           "y") else y
         if self.norm:

@@ -73,6 +73,12 @@ class RSSM(nn.Module):
         x = jnp.concatenate([deter.astype(self.dtype), embed.astype(self.dtype)], -1)
         return self._logits(self.obs_logits, self.obs_out(x))
 
+    def posterior_from_share(self, deter, embed_share):
+        """:meth:`posterior` with the embedding's share of its first matmul given
+        (:func:`embed_share`); the params' obs_out kernel then holds the h rows only
+        (:func:`scan_params`)."""
+        return self._logits(self.obs_logits, self.obs_out(deter, extra=embed_share))
+
     def initial(self, batch_shape: tuple = ()):
         """h₀ = tanh(W₀), z₀ = argmax one-hot of the prior of h₀, logit₀ = 0."""
         deter = jnp.broadcast_to(jnp.tanh(self.initial_deter), batch_shape + (self.deter,))
@@ -152,6 +158,32 @@ def obs_step(rssm: RSSM, params, state: dict, action, embed, is_first, noise, in
     return post, prior_logit(rssm, params, post["deter"])
 
 
+def embed_share(rssm: RSSM, params, embed) -> jax.Array:
+    """e·W_e, float32: the embedding's share of the posterior's first matmul [h; e]·W, which
+    depends on no recurrent state, so observe computes it for all steps before its scan."""
+    kernel = params["obs_out"]["kernel"][rssm.deter:]
+    return jnp.dot(embed.astype(rssm.dtype), kernel.astype(rssm.dtype),
+                   preferred_element_type=f32)
+
+
+def scan_params(rssm: RSSM, params) -> dict:
+    """The params the observe scan reads: obs_out's kernel keeps only its h rows (the
+    embedding's rows enter through :func:`embed_share`). Every cell of one size then has the
+    same param shapes inside the scan, whatever its embedding size."""
+    obs_out = params["obs_out"]
+    return {**params, "obs_out": {**obs_out, "kernel": obs_out["kernel"][:rssm.deter]}}
+
+
+def _same_shapes(trees) -> bool:
+    first = jax.tree.map(lambda x: (x.shape, x.dtype), trees[0])
+    return all(jax.tree.map(lambda x: (x.shape, x.dtype), t) == first for t in trees[1:])
+
+
+def _hyperparameters(rssm: RSSM) -> tuple:
+    return (rssm.deter, rssm.units, rssm.stoch, rssm.classes, rssm.unimix, rssm.action_clip,
+            jnp.dtype(rssm.dtype))
+
+
 def observe(cells: Sequence[tuple[RSSM, Any]], embeds: Sequence[jax.Array], actions, is_first,
             noises: Sequence[jax.Array], states: Sequence[dict] | None = None,
             unroll: int = 1, hoist_weight_grads: bool = False):
@@ -164,32 +196,48 @@ def observe(cells: Sequence[tuple[RSSM, Any]], embeds: Sequence[jax.Array], acti
     hoist_weight_grads: see :func:`_hoisted_posterior_scan` (config.RSSMConfig).
     Returns a list, per cell, of (posts, prior_logits) with a (B, T) leading shape.
 
-    The scan carries only what the recurrence needs: reset, GRU and posterior sample. The prior
-    reads h alone and feeds nothing back, so it runs once on all T x B deters after the scan:
-    two of the step's six dense layers (and their norms and unimix) leave the sequential loop,
-    forward and backward, and their weight gradients become one large matmul each instead of
-    T small ones accumulated step by step.
+    The scan carries only what the recurrence needs: reset, GRU and posterior sample. Work
+    that reads no recurrent state leaves the sequential loop and runs on all T x B rows at once:
+    the prior (it reads h alone and feeds nothing back: two of the step's six dense layers) and
+    the embedding's share of the posterior's first matmul (:func:`embed_share`). Cells of the
+    same hyperparameters (Scaffolder's two world models) are then alike inside the scan and
+    step as one, vmapped over a cell axis: each layer is one batched matmul for both cells.
     """
     batch = is_first.shape[0]
-    inits = [initial_state(rssm, params, (batch,)) for rssm, params in cells]
-    if states is None:
-        states = inits
-    swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (B, T, ...) <-> (T, B, ...)
-    xs = ([swap(e) for e in embeds], swap(actions), swap(is_first), [swap(n) for n in noises])
     modules, params = [rssm for rssm, _ in cells], [p for _, p in cells]
+    inits = [initial_state(rssm, p, (batch,)) for rssm, p in cells]
+    states = inits if states is None else list(states)
+    swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (B, T, ...) <-> (T, B, ...)
+    shares = [swap(embed_share(rssm, p, e)) for rssm, p, e in zip(modules, params, embeds)]
+    inner = [scan_params(rssm, p) for rssm, p in cells]
+    noises = [swap(n) for n in noises]
+    actions, is_first = swap(actions), swap(is_first)
     scan = _hoisted_posterior_scan if hoist_weight_grads else _posterior_scan
-    posts = scan(modules, unroll, params, inits, list(states), xs)
+    per_cell = (inner, inits, states, shares, noises)
+    alike = (len({_hyperparameters(rssm) for rssm in modules}) == 1
+             and all(_same_shapes(trees) for trees in per_cell))
+    if alike and len(cells) > 1:
+        def one_cell(params, init, state, share, noise):
+            return scan(modules[:1], unroll, [params], [init], [state],
+                        ([share], actions, is_first, [noise]))[0]
+
+        stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+        stacked = jax.vmap(one_cell)(*[stack(trees) for trees in per_cell])
+        posts = [jax.tree.map(lambda x: x[i], stacked) for i in range(len(cells))]
+    else:
+        posts = scan(modules, unroll, inner, inits, states, (shares, actions, is_first, noises))
     return [(jax.tree.map(swap, post), swap(prior_logit(rssm, p, post["deter"])))
             for rssm, p, post in zip(modules, params, posts)]
 
 
 def _reset_post_step(rssm: RSSM, params, init: dict, state: dict, inputs: tuple,
                      probes=None, record: bool = False):
-    """One observe step of one cell: reset on is_first, then :func:`post_step`. ``inputs``:
-    (embed, action, is_first, noise). With ``record``, also every matmul's input
+    """One observe step of one cell: reset on is_first, then :func:`post_step` from the
+    embedding's share (``params``: :func:`scan_params`). ``inputs``: (embed share, action,
+    is_first, noise). With ``record``, also every matmul's input
     ({layer: {"x": ...}}); ``probes`` (None, or {layer: {"y": zeros}}) are added to the matmul
     outputs (nets.MATMUL_PROBES)."""
-    embed, action, is_first, noise = inputs
+    share, action, is_first, noise = inputs
     state, action = reset_where_first(rssm, params, state, action, is_first, init)
     variables = {"params": params}
     if probes is not None:
@@ -197,7 +245,8 @@ def _reset_post_step(rssm: RSSM, params, init: dict, state: dict, inputs: tuple,
     mutable = [nets.MATMUL_INPUTS] if record else False
     deter = rssm.apply(variables, state, action, method=RSSM.sequence, mutable=mutable)
     deter, seq_inputs = deter if record else (deter, {})
-    logit = rssm.apply(variables, deter, embed, method=RSSM.posterior, mutable=mutable)
+    logit = rssm.apply(variables, deter, share, method=RSSM.posterior_from_share,
+                       mutable=mutable)
     logit, post_inputs = logit if record else (logit, {})
     post = {"deter": deter, "stoch": dists.onehot_sample(logit, noise), "logit": logit}
     return post, {**seq_inputs.get(nets.MATMUL_INPUTS, {}),
@@ -205,9 +254,9 @@ def _reset_post_step(rssm: RSSM, params, init: dict, state: dict, inputs: tuple,
 
 
 def _cell_inputs(xs: tuple, i: int) -> tuple:
-    """Cell i's (embed, action, is_first, noise) from the scan's shared inputs."""
-    embeds, actions, is_first, noises = xs
-    return embeds[i], actions, is_first, noises[i]
+    """Cell i's (embed share, action, is_first, noise) from the scan's shared inputs."""
+    shares, actions, is_first, noises = xs
+    return shares[i], actions, is_first, noises[i]
 
 
 def _scan_posteriors(modules, unroll: int, params, inits, states, xs, probes=None,

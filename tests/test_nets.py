@@ -280,6 +280,50 @@ def test_hoisted_observe_keeps_kernel_gradients_out_of_the_loop(cell):
     assert (most_carried(loop_carries(False)), most_carried(loop_carries(True))) == (2, 1)
 
 
+def _dots_in_scan_bodies(jaxpr) -> int:
+    """dot_general equations inside every scan body of ``jaxpr`` (nested calls included)."""
+    def dots(jaxpr, in_scan):
+        count = 0
+        for eqn in jaxpr.eqns:
+            inside = in_scan or eqn.primitive.name == "scan"
+            count += int(in_scan and eqn.primitive.name == "dot_general")
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (tuple, list)) else (value,):
+                    sub = getattr(sub, "jaxpr", sub)
+                    if hasattr(sub, "eqns"):
+                        count += dots(sub, inside)
+        return count
+    return dots(jaxpr.jaxpr, False)
+
+
+def test_alike_cells_step_as_one_batched_cell(cell):
+    """Two cells of one size (embedding sizes may differ) run one batched matmul per layer
+    in the observe scan, as many as one cell alone; cells of different sizes step apart."""
+    rssm, params = cell
+    wider = rssm_lib.init_params(rssm, jax.random.PRNGKey(1), ACTION, EMBED + 5)
+    smaller = rssm_lib.RSSM(DETER // 2, UNITS, STOCH, CLASSES)
+    small_params = rssm_lib.init_params(smaller, jax.random.PRNGKey(2), ACTION, EMBED)
+    embeds, actions, is_first, noises = _observe_inputs(2, 3)
+    wide_embed = jnp.concatenate([embeds[1], embeds[1][..., :5]], -1)
+
+    def scan_dots(cells, embeds):
+        jaxpr = jax.make_jaxpr(lambda: rssm_lib.observe(cells, embeds, actions, is_first,
+                                                        noises[:len(cells)]))()
+        return _dots_in_scan_bodies(jaxpr)
+
+    one = scan_dots([(rssm, params)], embeds[:1])
+    assert one == 4  # img_in, GRU, the posterior's h share, posterior logits
+    assert scan_dots([(rssm, params), (rssm, wider)], [embeds[0], wide_embed]) == one
+    assert scan_dots([(rssm, params), (smaller, small_params)], embeds) == 2 * one
+    # and the batched cells give what each gives alone
+    joint = rssm_lib.observe([(rssm, params), (rssm, wider)], [embeds[0], wide_embed], actions,
+                             is_first, noises)
+    alone = rssm_lib.observe([(rssm, wider)], [wide_embed], actions, is_first, noises[1:])
+    np.testing.assert_allclose(joint[1][0]["deter"], alone[0][0]["deter"], rtol=1e-5,
+                               atol=1e-6)
+    np.testing.assert_array_equal(joint[1][0]["stoch"], alone[0][0]["stoch"])
+
+
 def test_imagine_scan_equals_img_steps(cell):
     rssm, params = cell
     start = rssm_lib.initial_state(rssm, params, (3,))
