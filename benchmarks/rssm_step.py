@@ -52,7 +52,9 @@ Rollouts per update: 2 for presets with pi+ (scaffolder: pi+ in the scaffolded W
 pi-), else 1 (dreamerv3). NLI's two GRU steps per imagined step (scaffolded prior, target
 posterior) are independent and count once; the embed head and the target posterior that follow
 the scaffolded step are not included, so the floor stays a lower bound. Scaffolder's observe
-scans both world models jointly, also counted once.
+steps both world models as one cell vmapped over a cell axis (``rssm.observe``: one batched
+matmul per layer for both), counted once: the batched step reads twice the weights of the one
+timed here, so this too is a lower bound.
 
 Records (one per size, unroll factor, hoisting choice and method, ``"bench": "rssm_step"``) go to
 ``<out>/<date>-<card>.jsonl``.
