@@ -133,8 +133,8 @@ def lambda_returns(rewards, values, conts, discount: float, lam: float, unroll: 
     """R_H = v_H; R_t = r_{t+1} + γ c_{t+1} [(1 − λ) v_{t+1} + λ R_{t+1}] for t = H−1 … 0.
 
     rewards: (H, ...) = r_1 … r_H; values, conts: (H + 1, ...). Returns R_0 … R_{H−1}.
-    ``unroll``: steps per scan iteration (config.AgentConfig.imag_unroll; a GPU pays loop
-    overhead per iteration of this otherwise tiny scan).
+    ``unroll``: steps per scan iteration (a GPU pays loop overhead per iteration of this
+    otherwise tiny scan; the actor loss unrolls it whole).
     """
     disc = conts[1:] * discount
     interm = rewards + disc * values[1:] * (1.0 - lam)
@@ -166,8 +166,10 @@ def actor_loss(actor: Actor, config: AgentConfig, traj: dict, actor_dist: dict, 
     sg(s)); rewards (H, N); values (H + 1, N) from the online critic (not stop-gradiented).
     Returns (loss, (returns, new retnorm stats, metrics)).
     """
+    # Unrolled whole: the recurrence is H elementwise steps, which XLA then fuses into a few
+    # kernels, forward and backward, instead of a loop of H tiny iterations.
     returns = lambda_returns(rewards, values, traj["cont"], config.discount,
-                             config.return_lambda, config.imag_unroll)
+                             config.return_lambda, unroll=rewards.shape[0])
     rn = config.retnorm
     retnorm = dists.retnorm_update(retnorm, returns, rn.decay, rn.perclo, rn.perchi)
     scale = dists.retnorm_scale(retnorm, rn.max)

@@ -336,8 +336,9 @@ class AgentConfig:
     horizon: int = 333
     return_lambda: float = 0.95
     imag_horizon: int = 15
-    # Unroll factor of every scan over the imagination horizon H: the plain rollout
-    # (rssm.imagine), NLI (imagine.imagine_nested) and the lambda returns. See validate_unroll.
+    # Unroll factor of the rollout scans over the imagination horizon H: the plain rollout
+    # (rssm.imagine) and NLI (imagine.imagine_nested). See validate_unroll. (The lambda returns
+    # are always unrolled whole: behavior.actor_loss says why.)
     imag_unroll: int = 1
     batch_size: int = 16
     batch_length: int = 64

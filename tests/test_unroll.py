@@ -179,12 +179,15 @@ def test_update_unrolled_equals_rolled():
 
 
 def test_update_imagination_scans_are_unrolled():
-    """Every scan over H (pi+'s rollout, NLI, both lambda returns; forward and backward) runs
-    ``imag_unroll`` steps per iteration. T = 8 and H = 3 tell the scans apart."""
+    """Both rollouts over H (pi+'s and NLI; forward and backward) run ``imag_unroll`` steps
+    per iteration; both lambda returns (forward and backward) are unrolled whole (H steps per
+    iteration: elementwise only, so XLA fuses them). T = 8 and H = 3 tell the scans apart."""
     scans, _ = update_run(2)
     over_h = [scan for scan in scans if scan[0] == H]
-    assert len(over_h) >= 4, scans
-    assert {unroll for _, unroll, _ in over_h} == {2}, over_h
+    rollouts = [scan for scan in over_h if scan[1] == 2]
+    returns = [scan for scan in over_h if scan[1] == H]
+    assert len(rollouts) >= 2 and len(returns) >= 2, scans
+    assert len(rollouts) + len(returns) == len(over_h), over_h
     assert {length for length, _, _ in scans} <= {T, H}, scans
 
 
