@@ -51,10 +51,10 @@ rows). Only obs_step's forward+backward differs between the two.
 Rollouts per update: 2 for presets with pi+ (scaffolder: pi+ in the scaffolded WM and NLI for
 pi-), else 1 (dreamerv3). NLI's two GRU steps per imagined step (scaffolded prior, target
 posterior) are independent and count once; the embed head and the target posterior that follow
-the scaffolded step are not included, so the floor stays a lower bound. Scaffolder's observe
-steps both world models as one cell vmapped over a cell axis (``rssm.observe``: one batched
-matmul per layer for both), counted once: the batched step reads twice the weights of the one
-timed here, so this too is a lower bound.
+the scaffolded step are not included, so the floor stays a lower bound. The dual presets'
+observe steps both world models as one cell vmapped over a cell axis (``rssm.observe``: one
+batched matmul per layer for both); it is timed as such (``obs_pair_step*``) and their floor
+uses that time.
 
 Records (one per size, unroll factor, hoisting choice and method, ``"bench": "rssm_step"``) go to
 ``<out>/<date>-<card>.jsonl``.
@@ -80,7 +80,8 @@ from scaffolder_jax.world_model import compute_dtype
 
 f32 = jnp.float32
 DEFAULT_ACTION_SIZE = 20   # the Shadow Hand's actuators (blind_cube, blind_pen)
-TABLE_COLUMNS = ["size", "unroll", "hoist_weight_grads", "method", "obs_step_us", "obs_step_fwdbwd_us", "img_step_us",
+TABLE_COLUMNS = ["size", "unroll", "hoist_weight_grads", "method", "obs_step_us",
+                 "obs_step_fwdbwd_us", "obs_pair_step_fwdbwd_us", "img_step_us",
                  "img_step_fwdbwd_us", "sequential_steps_per_update", "floor_update_ms",
                  "floor_updates_per_s"]
 
@@ -128,15 +129,18 @@ def step_inputs(rssm: rssm_lib.RSSM, key, steps: int, batch: int, action_size: i
     return floats, rest
 
 
-def obs_scan(rssm: rssm_lib.RSSM, unroll: int = 1, hoist_weight_grads: bool = False):
-    """``rssm.observe`` of one cell, exactly as the world-model loss runs it (the prior hoisted
-    out of the scan onto all T x B deters); inputs time-major like ``img_scan``'s."""
+def obs_scan(rssm: rssm_lib.RSSM, unroll: int = 1, hoist_weight_grads: bool = False,
+             cells: int = 1):
+    """``rssm.observe`` of ``cells`` cells of this size, exactly as the world-model loss runs
+    it (2: Scaffolder's two world models, stepped as one batched cell); inputs time-major like
+    ``img_scan``'s. The second cell's params are the first's scaled by 0.9."""
     def run(params, start, floats, rest):
         swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, B, ...) -> (B, T, ...)
-        [outputs] = rssm_lib.observe([(rssm, params)], [swap(floats["embed"])],
-                                     swap(floats["action"]), swap(rest["is_first"]),
-                                     [swap(rest["noise"])], [start], unroll=unroll,
-                                     hoist_weight_grads=hoist_weight_grads)
+        every = [params, jax.tree.map(lambda x: 0.9 * x, params)][:cells]
+        outputs = rssm_lib.observe([(rssm, p) for p in every], [swap(floats["embed"])] * cells,
+                                   swap(floats["action"]), swap(rest["is_first"]),
+                                   [swap(rest["noise"])] * cells, [start] * cells,
+                                   unroll=unroll, hoist_weight_grads=hoist_weight_grads)
         return None, outputs
 
     return run
@@ -183,7 +187,8 @@ def time_compiled(compiled, args: tuple, repeats: int) -> float:
 
 def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: int,
                  repeats: int, unroll: int = 1) -> dict:
-    """Per-step microseconds of obs_step (batch B, T steps) and img_step (B*T, H steps), both
+    """Per-step microseconds of obs_step (batch B, T steps; ``obs_pair``: two cells as one
+    batched cell, Scaffolder's observe) and img_step (B*T, H steps), all
     scans unrolling ``unroll`` steps per loop iteration, the observe scan's weight gradients
     placed as ``config.rssm.hoist_weight_grads`` says. All four scans compile first, then are
     timed in one device turn (benchmarks.common.device_turn)."""
@@ -193,6 +198,8 @@ def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: i
     # (scan, batch, steps, embed size, whether the update differentiates the RSSM's params)
     hoist = config.rssm.hoist_weight_grads
     cases = {"obs": (obs_scan(rssm, unroll, hoist), batch, length, embed_size, True),
+             "obs_pair": (obs_scan(rssm, unroll, hoist, cells=2), batch, length, embed_size,
+                          True),
              "img": (img_scan(rssm, unroll), batch * length, horizon, None, False)}
     timed, compile_s = [], 0.0
     for name, (run, width, steps, embed, with_params) in cases.items():
@@ -215,13 +222,19 @@ def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: i
     return result
 
 
+def observe_cells(method: config_lib.MethodConfig) -> int:
+    """World models the observe scan steps: 2 for the dual presets (target and scaffolded)."""
+    return 2 if method.arch == "dual" else 1
+
+
 def floor(config: config_lib.AgentConfig, times: dict) -> dict:
     """Sequential RSSM steps per update and their summed forward+backward time."""
-    rollouts = imag_rollouts(config.method)
+    rollouts, cells = imag_rollouts(config.method), observe_cells(config.method)
     length, horizon = config.batch_length, config.imag_horizon
-    floor_us = (length * times["obs_step_fwdbwd_us"]
-                + horizon * rollouts * times["img_step_fwdbwd_us"])
-    return {"imag_rollouts": rollouts, "sequential_steps_per_update": length + horizon * rollouts,
+    obs_us = times["obs_pair_step_fwdbwd_us" if cells == 2 else "obs_step_fwdbwd_us"]
+    floor_us = length * obs_us + horizon * rollouts * times["img_step_fwdbwd_us"]
+    return {"imag_rollouts": rollouts, "observe_cells": cells,
+            "sequential_steps_per_update": length + horizon * rollouts,
             "floor_update_ms": floor_us / 1e3, "floor_updates_per_s": 1e6 / floor_us}
 
 

@@ -167,6 +167,10 @@ def test_imagination_rollouts_per_preset():
     assert rollouts["scaffolder"] == 2 and rollouts["dreamerv3_bc"] == 2
     assert rollouts["dreamerv3"] == 1 and rollouts["no_scaff_explore"] == 1
     assert rollouts["dreamerv3_privileged"] == 1 and rollouts["guided_obs"] == 1
+    cells = {name: rssm_step.observe_cells(preset)
+             for name, preset in config_lib.METHOD_PRESETS.items()}
+    assert cells["scaffolder"] == cells["no_scaff_explore"] == cells["dreamerv3_bc"] == 2
+    assert cells["dreamerv3"] == cells["dreamerv3_privileged"] == cells["guided_obs"] == 1
 
 
 def test_rssm_step_debug_records(tmp_path):
@@ -182,7 +186,8 @@ def test_rssm_step_debug_records(tmp_path):
         assert record["precision"] == "bfloat16"  # as configured, no debug block here
         assert (record["obs_batch"], record["obs_steps"]) == (16, 64)
         assert (record["img_batch"], record["img_steps"]) == (1024, 15)
-        for key in ("obs_step", "obs_step_fwdbwd", "img_step", "img_step_fwdbwd"):
+        for key in ("obs_step", "obs_step_fwdbwd", "obs_pair_step", "obs_pair_step_fwdbwd",
+                    "img_step", "img_step_fwdbwd"):
             assert record[f"{key}_us"] > 0
             assert record[f"{key}_tflops"] == pytest.approx(
                 record[f"{key}_gflop"] / record[f"{key}_us"] * 1e-3)
@@ -198,8 +203,11 @@ def test_rssm_step_debug_records(tmp_path):
                           + size.deter * units + units * latent) / 1e9
         assert record["img_step_gflop"] == pytest.approx(img, rel=1e-6)
         assert record["sequential_steps_per_update"] == 64 + 15 * rollouts
-        floor_ms = (64 * record["obs_step_fwdbwd_us"]
-                    + 15 * rollouts * record["img_step_fwdbwd_us"]) / 1e3
+        # two world models batched as one cell: twice the matmul work of one
+        assert record["obs_pair_step_gflop"] == pytest.approx(2 * record["obs_step_gflop"])
+        observe = "obs_pair_step_fwdbwd_us" if rollouts == 2 else "obs_step_fwdbwd_us"
+        assert record["observe_cells"] == (2 if rollouts == 2 else 1)
+        floor_ms = (64 * record[observe] + 15 * rollouts * record["img_step_fwdbwd_us"]) / 1e3
         assert record["floor_update_ms"] == pytest.approx(floor_ms)
         assert record["floor_updates_per_s"] == pytest.approx(1e3 / floor_ms)
     assert records[0]["obs_step_us"] == records[1]["obs_step_us"]  # one timing per size
