@@ -9,7 +9,9 @@ Files under the logdir:
 - ``videos/<policy>_<step>.gif``: evaluation videos (GIF: needs only Pillow).
 
 On resume the jsonl files are cut back to the checkpoint's step so that steps recomputed after
-the restore are not logged twice (TensorBoard files are append-only and keep both copies).
+the restore are not logged twice. TensorBoard's event files are append-only: each writer then
+starts a new file that opens with a purge marker (a session start at the checkpoint's step + 1),
+and TensorBoard hides every older event from that step on.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import math
 import pathlib
 import sys
 import time
+import uuid
 
 import imageio
 import numpy as np
@@ -62,18 +65,33 @@ class Logger:
         self.stream = stream
         self._writers = {}
         if tensorboard:
-            from tensorboardX import SummaryWriter
+            self._writers = self._open_writers()
 
-            names = [f"seed_{s}" for s in self.seeds] + ["mean"]
-            self._writers = {n: SummaryWriter(str(self.logdir / "tb" / n)) for n in names}
+    def _open_writers(self, purge_from: int | None = None) -> dict:
+        """One SummaryWriter per seed and one for the mean. ``purge_from``: TensorBoard hides
+        the events of earlier files from this step on (the marker opens the new file)."""
+        from tensorboardX import SummaryWriter
+
+        # event files are named by the second they open in: a unique suffix keeps a writer
+        # opened in the same second as an earlier one from overwriting its file
+        suffix = f".{uuid.uuid4().hex[:8]}"
+        if purge_from is not None:
+            suffix += f".resumed_at_{purge_from}"
+        names = [f"seed_{s}" for s in self.seeds] + ["mean"]
+        return {n: SummaryWriter(str(self.logdir / "tb" / n), purge_step=purge_from,
+                                 filename_suffix=suffix) for n in names}
 
     # -- resume ---------------------------------------------------------------------------
 
     def truncate_after(self, step: int) -> None:
+        """Forget everything logged after ``step`` (the checkpoint a run resumes from)."""
         for name in ("metrics.jsonl", "scores.jsonl"):
             dropped = truncate_jsonl(self.logdir / name, step)
             if dropped:
                 self.print(f"resume: dropped {dropped} line(s) of {name} after step {step}")
+        if self._writers:
+            self.close()
+            self._writers = self._open_writers(purge_from=step + 1)
 
     # -- records --------------------------------------------------------------------------
 
