@@ -45,8 +45,8 @@ class RSSMConfig:
     # Take the observe scan's weight gradients out of its backward loop: one matmul per kernel
     # over all T·B rows after the loop instead of T accumulations of every weight inside it
     # (rssm._hoisted_posterior_scan). Same gradients up to float rounding. On CPU it cut the
-    # small observe's forward+backward by 15-25% (benchmarks/results/README.md); False is
-    # plain autodiff.
+    # small observe's forward+backward by 0-15% in float32 and 15-35% in bfloat16
+    # (benchmarks/results/README.md); False is plain autodiff.
     hoist_weight_grads: bool = True
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
