@@ -148,8 +148,10 @@ case "${1:-envs}" in
       "rssm_large_4|python3 -m benchmarks.rssm_step --out $out --sizes large --unroll 4" \
       "$HOST_LOOP"
     ;;
-  learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs)
-    export LEARN_STEPS=${LEARN_STEPS:-8000} LEARN_EVAL=${LEARN_EVAL:-4000}
+  learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs);
+    # a budget the limit may cut short: every evaluation is written as it happens, so a run
+    # stopped by the limit keeps the scores it reached (REINFORCE updates got cheaper)
+    export LEARN_STEPS=${LEARN_STEPS:-16000} LEARN_EVAL=${LEARN_EVAL:-4000}
     echo "=== learn (limit ${LEARN_LIMIT:-480}s)"; learn_together "${LEARN_LIMIT:-480}"
     ;;
   final)  # one lent session for everything: measurements compile side by side and take turns
