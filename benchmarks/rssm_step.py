@@ -326,7 +326,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                       "xla_flags": os.environ.get("XLA_FLAGS", "")}
             common.append_record(record, path)
             records.append(record)
-        print(f"{size} (unroll {unroll}, hoist {config.rssm.hoist_weight_grads}): obs_step {times['obs_step_fwdbwd_us']:.1f} us, "
+        print(f"{size} (unroll {unroll}, hoist {config.rssm.hoist_weight_grads}): "
+              f"obs_step {times['obs_step_fwdbwd_us']:.1f} us, "
               f"img_step {times['img_step_fwdbwd_us']:.1f} us (fwd+bwd)", file=sys.stderr,
               flush=True)
     print(common.markdown_table(records, TABLE_COLUMNS))

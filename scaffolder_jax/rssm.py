@@ -295,11 +295,12 @@ def _hoisted_posterior_scan(modules, unroll: int, params, inits, states, xs):
     Plain autodiff of a scan adds every step's weight gradient x_tᵀ·dy_t into a float32
     accumulator the size of the weights, inside the backward loop: at the training batch
     (B = 16) that read-modify-write of every weight, T times, moves several times the bytes
-    of the step's own matmuls (which read each bf16 weight once). Here the backward loop differentiates the step with the matmul kernels held
-    constant, and zero probes added to the matmul outputs collect the per-step cotangents dy_t;
-    after the loop each kernel's gradient is one matmul over all T·B rows,
-    einsum(x, dy), with the matmul inputs x recorded by the forward loop. Norm scales, biases
-    and the learned initial state still accumulate in the loop (they are small).
+    of the step's own matmuls (which read each bf16 weight once). Here the backward loop
+    differentiates the step with the matmul kernels held constant, and zero probes added to
+    the matmul outputs collect the per-step cotangents dy_t; after the loop each kernel's
+    gradient is one matmul over all T·B rows, einsum(x, dy), with the matmul inputs x
+    recorded by the forward loop. Norm scales, biases and the learned initial state still
+    accumulate in the loop (they are small).
     """
     def step_inputs(i: int, params, inits, states, xs) -> dict:
         """Cell i's matmul inputs at one step (shapes only): {layer: {"x": (B, in)}}."""
