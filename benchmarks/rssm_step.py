@@ -188,10 +188,10 @@ def time_compiled(compiled, args: tuple, repeats: int) -> float:
 def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: int,
                  repeats: int, unroll: int = 1) -> dict:
     """Per-step microseconds of obs_step (batch B, T steps; ``obs_pair``: two cells as one
-    batched cell, Scaffolder's observe) and img_step (B*T, H steps), all
-    scans unrolling ``unroll`` steps per loop iteration, the observe scan's weight gradients
-    placed as ``config.rssm.hoist_weight_grads`` says. All four scans compile first, then are
-    timed in one device turn (benchmarks.common.device_turn)."""
+    batched cell, Scaffolder's observe) and img_step (B*T, H steps), all scans unrolling
+    ``unroll`` steps per loop iteration, the observe scan's weight gradients placed as
+    ``config.rssm.hoist_weight_grads`` says. All six scans (each forward, and forward+backward)
+    compile first, then are timed in one device turn (benchmarks.common.device_turn)."""
     rssm = make_rssm(config)
     params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), action_size, embed_size)
     batch, length, horizon = config.batch_size, config.batch_length, config.imag_horizon

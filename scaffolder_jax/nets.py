@@ -106,8 +106,9 @@ class Dense(nn.Module):
         else:
             y = (jnp.dot(x, kernel.astype(self.dtype), preferred_element_type=f32)
                  + extra).astype(self.dtype)
-        x = y + self.get_variable(MATMUL_PROBES, "y") if self.has_variable(MATMUL_PROBES,
-                                                                          "y") else y
+        if self.has_variable(MATMUL_PROBES, "y"):
+            y = y + self.get_variable(MATMUL_PROBES, "y")
+        x = y
         if self.norm:
             x = layer_norm(x, self.dtype, name="norm")
         else:
