@@ -215,8 +215,9 @@ def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: i
     with common.device_turn():
         for key, compiled, args, steps, gflop in timed:
             step_us = time_compiled(compiled, args, repeats) / steps * 1e6
+            # GFLOP per us: 1e9 FLOP / 1e-6 s = 1e15 FLOP/s = 1e3 TFLOP/s
             result.update({f"{key}_us": step_us, f"{key}_gflop": gflop,
-                           f"{key}_tflops": gflop / step_us * 1e-3})
+                           f"{key}_tflops": gflop / step_us * 1e3})
     result.update(obs_batch=batch, obs_steps=length, img_batch=batch * length,
                   img_steps=horizon, compile_s=compile_s)
     return result

@@ -107,7 +107,8 @@ def measure(setup, num_chunks: int) -> dict:
 
     start = time.perf_counter()
     state = loop.init_run_state(setup)
-    compiled = loop.compile_run(setup, state)  # as experiments.run does: evaluation included
+    # as experiments.run does: evaluation included
+    compiled = loop.compile_run(setup, state, report=_progress)
     prefill, chunk = compiled.prefill, compiled.chunk
     chunk_fn = loop.make_train_chunk(setup)
     full = loop.full_chunk(setup)

@@ -648,23 +648,41 @@ def _timed_compile(lowered) -> tuple[Any, float]:
     return compiled, time.perf_counter() - start
 
 
-def compile_run(setup: Setup, abstract_state: RunState) -> Compiled:
+def _silent(message: str) -> None:
+    del message
+
+
+def compile_run(setup: Setup, abstract_state: RunState, report=_silent) -> Compiled:
     """Compile prefill, chunk and evaluation ahead of time (timed separately from training).
 
     Tracing needs the interpreter, so the three are lowered one after another; XLA compiles
     without holding it, so they compile in parallel threads and the time to the first chunk is
     the longest compile rather than the sum (on a 2-core CPU: 43 s -> 35 s for blind_nav debug).
-    ``seconds`` holds each compile's own duration (they overlap) and ``wall``, the time taken."""
+    ``seconds`` holds each lowering's and compile's own duration (the compiles overlap) and
+    ``wall``, the time taken. ``report(message)`` hears of each phase as it ends, so a run
+    stopped during a long compile still says where its time went."""
     start = time.perf_counter()
     iters = jax.ShapeDtypeStruct((), jnp.int32)
     keys = jax.ShapeDtypeStruct((len(setup.run.seeds), 2), jnp.uint32)
     step = jax.ShapeDtypeStruct((), jnp.int32)
-    lowered = {"chunk": make_train_chunk(setup).lower(abstract_state, iters),
-               "prefill": make_prefill(setup).lower(abstract_state),
-               "evaluate": make_evaluate(setup).lower(abstract_state.agent, keys, step)}
+    lowerings = {"chunk": lambda: make_train_chunk(setup).lower(abstract_state, iters),
+                 "prefill": lambda: make_prefill(setup).lower(abstract_state),
+                 "evaluate": lambda: make_evaluate(setup).lower(abstract_state.agent, keys, step)}
+    lowered, seconds = {}, {}
+    for name, lower in lowerings.items():
+        began = time.perf_counter()
+        lowered[name] = lower()
+        seconds[f"lower_{name}"] = time.perf_counter() - began
+        report(f"lowered {name} in {seconds[f'lower_{name}']:.1f} s")
+    results = {}
     with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
-        results = dict(zip(lowered, pool.map(_timed_compile, lowered.values())))
-    seconds = {name: took for name, (_, took) in results.items()}
+        futures = {pool.submit(_timed_compile, value): name for name, value in lowered.items()}
+        for future in concurrent.futures.as_completed(futures):
+            name = futures[future]
+            results[name] = future.result()
+            seconds[name] = results[name][1]
+            report(f"compiled {name} in {seconds[name]:.1f} s "
+                   f"({time.perf_counter() - start:.1f} s since lowering began)")
     seconds["wall"] = time.perf_counter() - start
     render = make_render(setup) if should_record(setup) else None
     return Compiled(results["prefill"][0], results["chunk"][0], results["evaluate"][0], render,
@@ -751,7 +769,7 @@ def _restore_or_init(setup: Setup, checkpointer, abstract_state, logger) -> RunS
 def _prepare(setup: Setup, checkpointer, logger) -> tuple[Compiled, RunState]:
     """Compile (timed), check device memory, then restore the newest checkpoint or start."""
     abstract = abstract_run_state(setup)
-    compiled = compile_run(setup, abstract)
+    compiled = compile_run(setup, abstract, report=logger.print)
     logger.print("compile seconds (time to first chunk): " + ", ".join(
         f"{k} {v:.1f}" for k, v in compiled.seconds.items()))
     plan = memory_plan(abstract, compiled.chunk)

@@ -189,8 +189,8 @@ def test_rssm_step_debug_records(tmp_path):
         for key in ("obs_step", "obs_step_fwdbwd", "obs_pair_step", "obs_pair_step_fwdbwd",
                     "img_step", "img_step_fwdbwd"):
             assert record[f"{key}_us"] > 0
-            assert record[f"{key}_tflops"] == pytest.approx(
-                record[f"{key}_gflop"] / record[f"{key}_us"] * 1e-3)
+            flop_per_s = record[f"{key}_gflop"] * 1e9 / (record[f"{key}_us"] * 1e-6)
+            assert record[f"{key}_tflops"] == pytest.approx(flop_per_s / 1e12)
         # the matmuls' backward: the input gradient (one forward's cost) and, where the
         # update trains the RSSM (the world-model loss's obs_step), the weight gradient (one
         # more); imagination under an actor loss has no weight gradients

@@ -27,8 +27,15 @@ def test_throughput_writes_one_complete_record(tmp_path, capsys):
     assert record["compile_s"] > 0 and record["tflops"] > 0 and record["update_gflop"] > 0
     # The chunk, prefill and evaluation compile in parallel: the wall time is at least the
     # longest of them and is part of the time to the first step.
+    # Lowerings run one after another before the compiles, so the wall time also covers them.
     parts = record["compile_parts_s"]
-    assert set(parts) == {"chunk", "prefill", "evaluate", "wall"}
-    assert parts["wall"] >= max(parts["chunk"], parts["prefill"], parts["evaluate"])
+    names = ("chunk", "prefill", "evaluate")
+    assert set(parts) == {"wall", *names, *(f"lower_{name}" for name in names)}
+    lowering = sum(parts[f"lower_{name}"] for name in names)
+    assert parts["wall"] >= lowering + max(parts[name] for name in names)
     assert record["compile_s"] >= parts["wall"]
-    assert "| blind_nav | dreamerv3 | debug |" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "| blind_nav | dreamerv3 | debug |" in captured.out
+    # each phase is reported as it ends, so a run stopped mid-compile says where its time went
+    for name in names:
+        assert f"lowered {name} in" in captured.err and f"compiled {name} in" in captured.err
