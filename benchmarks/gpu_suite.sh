@@ -5,6 +5,8 @@
 #   bash benchmarks/gpu_suite.sh envs        # env steps/s (hand, arm), renderer frames/s
 #   bash benchmarks/gpu_suite.sh train       # fused-loop throughput targets (issue 7)
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
+#   bash benchmarks/gpu_suite.sh compile_flags  # next: what the GPU compile spends its time on
+#   bash benchmarks/gpu_suite.sh train_small    # then: the small-size targets, 4 side by side
 #   bash benchmarks/gpu_suite.sh train_side|envs_side|learn_side
 #       # the plan for three calls: side by side behind a compile barrier (see `together`).
 #       # 30 device minutes hold three such calls only if the machine stays warm between them
@@ -87,6 +89,24 @@ case "${1:-envs}" in
       "cube_large_unroll|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3 --agent.rssm.unroll=4 --agent.imag_unroll=3" \
       "$CUBE_LARGE_GRAPHS" \
       "$HOST_LOOP"
+    ;;
+  compile_flags)  # issue 7, the next call: on 2026-12-14 eight measurements compiling side by
+    # side took over 6 minutes each (a small dreamerv3 chunk: 355 s) and the large scaffolder
+    # chunk alone did not compile within about 170 s. What dominates the GPU compile? Three
+    # large runs side by side, differing only in XLA's GEMM autotuning: the default, no Triton
+    # GEMMs (cuBLAS only: far fewer candidate kernels to compile and time), no autotuning.
+    # Each prints every lowering and compile as it ends; the timed parts give updates/s too.
+    together ${SIDE_LIMIT:-540} \
+      "$CUBE_LARGE" \
+      "cube_large_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false ${CUBE_LARGE#*|}" \
+      "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 ${CUBE_LARGE#*|}"
+    ;;
+  train_small)  # issue 7's small-size targets, four processes (not eight) side by side
+    together ${SIDE_LIMIT:-540} \
+      "$PICK_SMALL" \
+      "$SEEDS_1" \
+      "$SEEDS_8" \
+      "$DREAMER_1"
     ;;
   train_core)  # issue 7's targets only, when the device time left holds one short call; the
     # large run also with the observe scan's weight gradients inside its loop (plain autodiff),
