@@ -26,7 +26,7 @@ learn_together() {  # learn_together SECONDS: the three blind_nav runs side by s
   for method in scaffolder dreamerv3 dreamerv3_privileged; do
     timeout "$limit" python3 -m experiments.run --env=blind_nav --method=$method --seeds=4 \
       --steps=${LEARN_STEPS:-20000} --eval_every=${LEARN_EVAL:-5000} --logdir=/tmp/learn/$method \
-      > /tmp/learn-$method.log 2>&1 &
+      ${LEARN_ARGS:-} > /tmp/learn-$method.log 2>&1 &
   done
   wait
   unset XLA_PYTHON_CLIENT_PREALLOCATE
@@ -171,8 +171,12 @@ case "${1:-envs}" in
   learn_side)  # issue 4: the three blind_nav runs share the card (no timing claims beyond theirs);
     # a budget the limit may cut short: every evaluation is written as it happens, so a run
     # stopped by the limit keeps the scores it reached (REINFORCE updates got cheaper)
-    export LEARN_STEPS=${LEARN_STEPS:-16000} LEARN_EVAL=${LEARN_EVAL:-4000}
-    echo "=== learn (limit ${LEARN_LIMIT:-480}s)"; learn_together "${LEARN_LIMIT:-480}"
+    # The spec's train ratio 512 at 4 envs is 2 updates per env step: a 10-minute call then
+    # holds under 10k env steps per method, too few to learn anything. So this call trades
+    # replay ratio for env steps: ratio 64 over 16 envs (LEARN_ARGS), the same for all methods.
+    export LEARN_STEPS=${LEARN_STEPS:-60000} LEARN_EVAL=${LEARN_EVAL:-10000}
+    export LEARN_ARGS=${LEARN_ARGS---run.train_ratio=64 --run.num_envs=16}
+    echo "=== learn (limit ${LEARN_LIMIT:-530}s)"; learn_together "${LEARN_LIMIT:-530}"
     ;;
   final)  # one lent session for everything: measurements compile side by side and take turns
     # on the card for their timed parts (benchmarks.common.device_turn); then the three blind_nav
