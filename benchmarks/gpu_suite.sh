@@ -173,9 +173,9 @@ case "${1:-envs}" in
     # stopped by the limit keeps the scores it reached (REINFORCE updates got cheaper)
     # The spec's train ratio 512 at 4 envs is 2 updates per env step: a 10-minute call then
     # holds under 10k env steps per method, too few to learn anything. So this call trades
-    # replay ratio for env steps: ratio 64 over 16 envs (LEARN_ARGS), the same for all methods.
-    export LEARN_STEPS=${LEARN_STEPS:-60000} LEARN_EVAL=${LEARN_EVAL:-10000}
-    export LEARN_ARGS=${LEARN_ARGS---run.train_ratio=64 --run.num_envs=16}
+    # replay ratio for env steps: ratio 32 over 16 envs (LEARN_ARGS), the same for all methods.
+    export LEARN_STEPS=${LEARN_STEPS:-80000} LEARN_EVAL=${LEARN_EVAL:-5000}
+    export LEARN_ARGS=${LEARN_ARGS---run.train_ratio=32 --run.num_envs=16}
     echo "=== learn (limit ${LEARN_LIMIT:-530}s)"; learn_together "${LEARN_LIMIT:-530}"
     ;;
   final)  # one lent session for everything: measurements compile side by side and take turns
