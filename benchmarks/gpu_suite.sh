@@ -101,6 +101,14 @@ case "${1:-envs}" in
       "cube_large_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false ${CUBE_LARGE#*|}" \
       "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 ${CUBE_LARGE#*|}"
     ;;
+  compile_flags_nav)  # compile_flags on a task whose compile ends within a short call:
+    # blind_nav at its own size (xsmall), where three side by side compiled in 112-164 s
+    NAV="$tp --env=blind_nav --method=scaffolder --train_ratio=32 --seeds=1 --num_envs=16 --chunk_steps=1024 --chunks=1"
+    together ${SIDE_LIMIT:-170} \
+      "nav|$NAV" \
+      "nav_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $NAV" \
+      "nav_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $NAV"
+    ;;
   train_small)  # issue 7's small-size targets, four processes (not eight) side by side
     together ${SIDE_LIMIT:-540} \
       "$PICK_SMALL" \
