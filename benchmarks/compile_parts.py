@@ -1,0 +1,151 @@
+"""Where the time to first step goes: lowering and compiling each part of a run on its own.
+
+    python -m benchmarks.compile_parts --env=blind_cube --method=scaffolder --size=large \
+        [--train_ratio=16] [--num_envs=256] [--seeds=1] [--parts=env_step,act,update,chunk] \
+        [--configs=...] [--agent.rssm.hoist_weight_grads=False ...]
+
+``experiments.run`` compiles three programs before its first chunk (``loop.compile_run``:
+prefill, chunk and evaluation, in parallel threads). Each holds the env step, and the chunk also
+the agent's act and update, so their compile times alone do not say which piece is expensive.
+This script lowers and compiles the pieces one after another, nothing else compiling beside
+them, so each time is that piece's own:
+
+- ``env_step``: one batched step of the training env (``num_envs`` envs, auto-reset included);
+- ``act``: one acting step of one seed's agent for those envs;
+- ``update``: one ``Agent.update`` of one seed on a replay batch of the run's shape;
+- ``prefill``, ``chunk``, ``evaluate``: the run's own programs, as ``compile_run`` builds them.
+
+Per part: ``lower_s`` (tracing and lowering to StableHLO, Python-bound), ``compile_s`` (XLA,
+with GPU autotuning where it applies) and ``hlo_instructions`` (of the optimised module: a
+size that shows what grows the compile). ``XLA_FLAGS`` is recorded, so runs with different
+autotuning or Triton settings can be compared. One JSON record per part goes to
+``<out>/<date>-<card>.jsonl``; a markdown table is printed at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks import common
+
+PARTS = ("env_step", "act", "update", "prefill", "chunk", "evaluate")
+COLUMNS = ["env", "method", "size", "part", "lower_s", "compile_s", "hlo_instructions"]
+# an instruction line of HLO text: "  name = type op(...)", the ROOT line included
+_INSTRUCTION = re.compile(r"^\s*(ROOT\s+)?[%\w.\-]+\s+=\s", re.MULTILINE)
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.compile_parts",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--method", default="scaffolder")
+    parser.add_argument("--size", default=None, help="default: the task's")
+    parser.add_argument("--train_ratio", default=None, help="default: the task's")
+    parser.add_argument("--num_envs", default=None, help="default: the task's")
+    parser.add_argument("--seeds", default="1", help="seed count of the run's programs")
+    parser.add_argument("--chunk_steps", type=int, default=None)
+    parser.add_argument("--parts", default=",".join(PARTS),
+                        help=f"comma list of {', '.join(PARTS)}")
+    parser.add_argument("--configs", default="")
+    parser.add_argument("--out", default="benchmarks/results")
+    args, extra = common.parse_with_dotted(parser, argv)
+    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    unknown = [p for p in parts if p not in PARTS]
+    if unknown or not parts:
+        parser.error(f"--parts: unknown {unknown or 'empty list'}; valid: {', '.join(PARTS)}")
+    return args, parts, extra
+
+
+def hlo_instructions(compiled) -> int | None:
+    """Instructions in the optimised HLO module (None where the backend gives no text)."""
+    try:
+        text = compiled.as_text()
+    except Exception:  # noqa: BLE001 - some backends have no text form; the count is optional
+        return None
+    return len(_INSTRUCTION.findall(text)) if text else None
+
+
+def time_part(lower) -> dict:
+    """Lower (``lower()`` returns a ``jax.stages.Lowered``), then compile, each timed."""
+    start = time.perf_counter()
+    lowered = lower()
+    lowered_at = time.perf_counter()
+    compiled = lowered.compile()
+    compiled_at = time.perf_counter()
+    return {"lower_s": lowered_at - start, "compile_s": compiled_at - lowered_at,
+            "hlo_instructions": hlo_instructions(compiled)}
+
+
+def _first_seed(tree):
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), tree)
+
+
+def part_lowerings(setup) -> dict:
+    """name -> a function lowering that part at the run's abstract shapes."""
+    from scaffolder_jax import loop
+    from scaffolder_jax import replay as replay_lib
+
+    state = loop.abstract_run_state(setup)
+    one = _first_seed(state)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    step = jax.ShapeDtypeStruct((), jnp.int32)
+    schedule = setup.schedule
+    action = jax.eval_shape(lambda k: setup.task.action_spec.sample(k, (schedule.num_envs,)),
+                            key)
+    batch = jax.eval_shape(lambda r, k: replay_lib.sample(r, k, schedule.batch_size,
+                                                          schedule.batch_length), one.replay, key)
+    seed_keys = jax.ShapeDtypeStruct((len(setup.run.seeds), 2), jnp.uint32)
+
+    def act(agent_state, carry, env_state, explore, act_key, env_step):
+        return setup.agent.act(agent_state, carry, env_state.obs, env_state.is_first, act_key,
+                               explore, env_step)
+
+    return {
+        "env_step": lambda: jax.jit(setup.train_env.step).lower(one.env, action),
+        "act": lambda: jax.jit(act).lower(one.agent, one.carry, one.env, one.explore, key, step),
+        "update": lambda: jax.jit(setup.agent.update).lower(one.agent, batch, key, step),
+        "prefill": lambda: loop.make_prefill(setup).lower(state),
+        "chunk": lambda: loop.make_train_chunk(setup).lower(state, step),
+        "evaluate": lambda: loop.make_evaluate(setup).lower(state.agent, seed_keys, step),
+    }
+
+
+def main(argv=None) -> int:
+    from benchmarks.throughput import experiment_argv
+    from experiments import run as run_cli
+
+    argv = sys.argv[1:] if argv is None else argv
+    args, parts, extra = parse(argv)
+    experiment = run_cli.parse_args(experiment_argv(
+        args, args.method, args.size, args.train_ratio, args.seeds, args.num_envs, extra))
+    setup = run_cli.build(experiment)
+    lowerings = part_lowerings(setup)
+    records = []
+    for part in parts:
+        result = time_part(lowerings[part])
+        record = {
+            "date": time.strftime("%Y-%m-%d", time.gmtime()), "card": common.card_name(),
+            "bench": "compile_parts", "env": args.env, "method": args.method,
+            "size": experiment.size, "part": part, **result,
+            "train_ratio": float(setup.run.train_ratio), "seeds": len(setup.run.seeds),
+            "num_envs": setup.run.num_envs, "overrides": list(extra), "configs": args.configs,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "command": common.command_line(),
+            "git_sha": common.git_sha()}
+        common.append_record(record, common.results_path(args.out))
+        records.append(record)
+        print(f"[compile_parts] {part}: lowered {result['lower_s']:.1f} s, compiled "
+              f"{result['compile_s']:.1f} s, {result['hlo_instructions']} HLO instructions",
+              file=sys.stderr, flush=True)
+    print(common.markdown_table(records, COLUMNS))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""CPU smoke test of benchmarks/compile_parts.py: records, the instruction count, bad input."""
+
+import json
+
+import pytest
+
+from benchmarks import compile_parts
+
+HLO_TEXT = """HloModule jit_f, entry_computation_layout={(f32[3]{0})->f32[3]{0}}
+
+%fused_computation (param_0: f32[3]) -> f32[3] {
+  %param_0 = f32[3]{0} parameter(0)
+  %constant.1 = f32[] constant(2)
+  %broadcast.2 = f32[3]{0} broadcast(f32[] %constant.1), dimensions={}
+  ROOT %multiply.3 = f32[3]{0} multiply(f32[3]{0} %param_0, f32[3]{0} %broadcast.2)
+}
+
+ENTRY %main.4 (Arg_0.1: f32[3]) -> f32[3] {
+  %Arg_0.1 = f32[3]{0} parameter(0)
+  ROOT %fusion = f32[3]{0} fusion(f32[3]{0} %Arg_0.1), kind=kLoop, calls=%fused_computation
+}
+"""
+
+
+class _Text:
+    def __init__(self, text):
+        self.text = text
+
+    def as_text(self):
+        return self.text
+
+
+def test_instruction_count_counts_every_instruction_line_and_nothing_else():
+    # 4 in the fused computation + 2 in the entry; the module and computation headers,
+    # braces and blank lines are not instructions
+    assert compile_parts.hlo_instructions(_Text(HLO_TEXT)) == 6
+    assert compile_parts.hlo_instructions(_Text("")) is None
+
+
+def test_each_part_gets_one_record_with_its_own_times(tmp_path, capsys):
+    argv = ["--env=blind_nav", "--method=dreamerv3", "--configs=debug",
+            "--parts=env_step,act", f"--out={tmp_path}"]
+    assert compile_parts.main(argv) == 0
+    (path,) = tmp_path.glob("*.jsonl")
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    assert [r["part"] for r in records] == ["env_step", "act"]
+    for record in records:
+        assert (record["env"], record["method"], record["size"]) == ("blind_nav", "dreamerv3",
+                                                                     "debug")
+        assert record["lower_s"] > 0 and record["compile_s"] > 0
+        assert isinstance(record["hlo_instructions"], int) and record["hlo_instructions"] > 0
+        assert isinstance(record["xla_flags"], str) and record["card"] == "cpu"
+        assert record["num_envs"] == 2   # the debug block's env count
+    assert "| blind_nav | dreamerv3 | debug | act |" in capsys.readouterr().out
+
+
+def test_an_unknown_part_is_refused_naming_the_valid_ones(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        compile_parts.main(["--env=blind_nav", "--parts=update,backward"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "backward" in err and "env_step" in err and "evaluate" in err
