@@ -5,7 +5,8 @@
 #   bash benchmarks/gpu_suite.sh envs        # env steps/s (hand, arm), renderer frames/s
 #   bash benchmarks/gpu_suite.sh train       # fused-loop throughput targets (issue 7)
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
-#   bash benchmarks/gpu_suite.sh compile_flags  # next: what the GPU compile spends its time on
+#   bash benchmarks/gpu_suite.sh compile_parts  # next: each part's GPU compile under 3 XLA settings
+#   bash benchmarks/gpu_suite.sh compile_flags  # then: the large run itself under those settings
 #   bash benchmarks/gpu_suite.sh train_small    # then: the small-size targets, 4 side by side
 #   bash benchmarks/gpu_suite.sh train_side|envs_side|learn_side
 #       # the plan for three calls: side by side behind a compile barrier (see `together`).
@@ -100,6 +101,20 @@ case "${1:-envs}" in
       "$CUBE_LARGE" \
       "cube_large_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false ${CUBE_LARGE#*|}" \
       "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 ${CUBE_LARGE#*|}"
+    ;;
+  compile_parts)  # issue 7, first call of the next session (short: calls of 2026-12-14 were
+    # taken back after about 7 minutes): what the GPU compile spends its time on. On the 2-core
+    # CPU the large blind_cube parts compile alone in env step 29 s, update 33 s, act 1.5 s
+    # (benchmarks/results/2026-12-14-cpu.jsonl), while the GPU chunk took over 170 s: the
+    # GPU-only passes (GEMM autotuning, Triton) are the suspects. Each process compiles the
+    # env step, then the update, under one XLA setting; the three run side by side (compiles
+    # only, so no barrier: the 16 host cores hold them, and the two that autotune share the
+    # card for it, which the record's conditions must say).
+    CP="python3 -m benchmarks.compile_parts --out $out --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --num_envs=256 --parts=env_step,update"
+    together ${SIDE_LIMIT:-300} \
+      "parts|$CP" \
+      "parts_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $CP" \
+      "parts_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $CP"
     ;;
   compile_flags_nav)  # compile_flags on a task whose compile ends within a short call:
     # blind_nav at its own size (xsmall), where three side by side compiled in 112-164 s
