@@ -33,7 +33,11 @@ learn_together() {  # learn_together SECONDS: the three blind_nav runs side by s
   unset XLA_PYTHON_CLIENT_PREALLOCATE
   for method in scaffolder dreamerv3 dreamerv3_privileged; do
     echo "=== learn $method"; grep -v -i warp /tmp/learn-$method.log | tail -n 8
+    grep -v -i warp /tmp/learn-$method.log > /tmp/learn/$method/run.log
   done
+  { python3 -m experiments.summarize /tmp/learn/{scaffolder,dreamerv3,dreamerv3_privileged}
+    echo; python3 -m experiments.summarize /tmp/learn/scaffolder --policy=explore
+  } 2>&1 | tee "$out/learn-blind_nav-summary.md"
   tar -czf "$out/learn-blind_nav.tar.gz" --exclude='checkpoints' --exclude='videos' \
     --exclude='events.*' -C /tmp learn
 }
