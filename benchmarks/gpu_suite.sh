@@ -5,9 +5,13 @@
 #   bash benchmarks/gpu_suite.sh envs        # env steps/s (hand, arm), renderer frames/s
 #   bash benchmarks/gpu_suite.sh train       # fused-loop throughput targets (issue 7)
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
-#   bash benchmarks/gpu_suite.sh compile_parts  # next: each part's GPU compile under 3 XLA settings
-#   bash benchmarks/gpu_suite.sh compile_flags  # then: the large run itself under those settings
-#   bash benchmarks/gpu_suite.sh train_small    # then: the small-size targets, 4 side by side
+# The plan for the next lent session, in this order (calls of 2026-12-14 were taken back after
+# 2.5-7 minutes, so the short one goes first and each result is worth having on its own):
+#   bash benchmarks/gpu_suite.sh learn_side     # issue 4: blind_nav, 3 methods x 4 seeds (530 s)
+#   bash benchmarks/gpu_suite.sh compile_parts  # issue 7: each part's GPU compile, 3 XLA settings
+#   bash benchmarks/gpu_suite.sh compile_flags  # the large run itself under those settings
+#   bash benchmarks/gpu_suite.sh train_small    # the small-size targets, 4 side by side
+# Older stages:
 #   bash benchmarks/gpu_suite.sh train_side|envs_side|learn_side
 #       # the plan for three calls: side by side behind a compile barrier (see `together`).
 #       # 30 device minutes hold three such calls only if the machine stays warm between them
