@@ -6,7 +6,7 @@
 #   bash benchmarks/gpu_suite.sh train       # fused-loop throughput targets (issue 7)
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
 # The plan for the next lent session, in this order (calls of 2026-12-14 were taken back after
-# 2.5-7 minutes, so the short one goes first and each result is worth having on its own):
+# 2.5-7 minutes: learn_side first, as it alone would close an issue; each stands on its own):
 #   bash benchmarks/gpu_suite.sh learn_side     # issue 4: blind_nav, 3 methods x 4 seeds (530 s)
 #   bash benchmarks/gpu_suite.sh compile_parts  # issue 7: each part's GPU compile, 3 XLA settings
 #   bash benchmarks/gpu_suite.sh compile_flags  # the large run itself under those settings
