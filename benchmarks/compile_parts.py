@@ -13,7 +13,8 @@ them, so each time is that piece's own:
 - ``env_step``: one batched step of the training env (``num_envs`` envs, auto-reset included);
 - ``act``: one acting step of one seed's agent for those envs;
 - ``update``: one ``Agent.update`` of one seed on a replay batch of the run's shape;
-- ``prefill``, ``chunk``, ``evaluate``: the run's own programs, as ``compile_run`` builds them.
+- ``prefill``, ``chunk``, ``evaluate``: the run's own programs (``loop.run_lowerings``, which
+  ``compile_run`` compiles).
 
 Per part: ``lower_s`` (tracing and lowering to StableHLO, Python-bound), ``compile_s`` (XLA,
 with GPU autotuning where it applies) and ``hlo_instructions`` (of the optimised module: a
@@ -89,19 +90,16 @@ def _first_seed(tree):
 
 def part_lowerings(setup) -> dict:
     """name -> a function lowering that part at the run's abstract shapes."""
+    from benchmarks.throughput import replay_batch_shape
     from scaffolder_jax import loop
-    from scaffolder_jax import replay as replay_lib
 
     state = loop.abstract_run_state(setup)
     one = _first_seed(state)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     step = jax.ShapeDtypeStruct((), jnp.int32)
-    schedule = setup.schedule
-    action = jax.eval_shape(lambda k: setup.task.action_spec.sample(k, (schedule.num_envs,)),
-                            key)
-    batch = jax.eval_shape(lambda r, k: replay_lib.sample(r, k, schedule.batch_size,
-                                                          schedule.batch_length), one.replay, key)
-    seed_keys = jax.ShapeDtypeStruct((len(setup.run.seeds), 2), jnp.uint32)
+    action = jax.eval_shape(
+        lambda k: setup.task.action_spec.sample(k, (setup.schedule.num_envs,)), key)
+    batch = replay_batch_shape(setup, one.replay, key)
 
     def act(agent_state, carry, env_state, explore, act_key, env_step):
         return setup.agent.act(agent_state, carry, env_state.obs, env_state.is_first, act_key,
@@ -111,9 +109,7 @@ def part_lowerings(setup) -> dict:
         "env_step": lambda: jax.jit(setup.train_env.step).lower(one.env, action),
         "act": lambda: jax.jit(act).lower(one.agent, one.carry, one.env, one.explore, key, step),
         "update": lambda: jax.jit(setup.agent.update).lower(one.agent, batch, key, step),
-        "prefill": lambda: loop.make_prefill(setup).lower(state),
-        "chunk": lambda: loop.make_train_chunk(setup).lower(state, step),
-        "evaluate": lambda: loop.make_evaluate(setup).lower(state.agent, seed_keys, step),
+        **loop.run_lowerings(setup, state),   # prefill, chunk, evaluate: as compile_run has them
     }
 
 

@@ -37,7 +37,7 @@ learn_together() {  # learn_together SECONDS: the three blind_nav runs side by s
   unset XLA_PYTHON_CLIENT_PREALLOCATE
   for method in scaffolder dreamerv3 dreamerv3_privileged; do
     echo "=== learn $method"; grep -v -i warp /tmp/learn-$method.log | tail -n 8
-    grep -v -i warp /tmp/learn-$method.log > /tmp/learn/$method/run.log
+    mkdir -p /tmp/learn/$method; grep -v -i warp /tmp/learn-$method.log > /tmp/learn/$method/run.log
   done
   { python3 -m experiments.summarize /tmp/learn/{scaffolder,dreamerv3,dreamerv3_privileged}
     echo; python3 -m experiments.summarize /tmp/learn/scaffolder --policy=explore
@@ -99,8 +99,8 @@ case "${1:-envs}" in
       "$CUBE_LARGE_GRAPHS" \
       "$HOST_LOOP"
     ;;
-  compile_flags)  # issue 7, the next call: on 2026-12-14 eight measurements compiling side by
-    # side took over 6 minutes each (a small dreamerv3 chunk: 355 s) and the large scaffolder
+  compile_flags)  # issue 7 (third in the plan above): on 2026-12-14 eight measurements
+    # compiling side by side took over 6 minutes each (a small dreamerv3 chunk: 355 s) and the large scaffolder
     # chunk alone did not compile within about 170 s. What dominates the GPU compile? Three
     # large runs side by side, differing only in XLA's GEMM autotuning: the default, no Triton
     # GEMMs (cuBLAS only: far fewer candidate kernels to compile and time), no autotuning.
@@ -110,9 +110,9 @@ case "${1:-envs}" in
       "cube_large_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false ${CUBE_LARGE#*|}" \
       "cube_large_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 ${CUBE_LARGE#*|}"
     ;;
-  compile_parts)  # issue 7, first call of the next session (short: calls of 2026-12-14 were
-    # taken back after about 7 minutes): what the GPU compile spends its time on. On the 2-core
-    # CPU the large blind_cube parts compile alone in env step 29 s, update 33 s, act 1.5 s
+  compile_parts)  # issue 7 (second in the plan above; short, 300 s, since calls of 2026-12-14
+    # were taken back after 2.5-7 minutes): what the GPU compile spends its time on. On the
+    # 2-core CPU the large blind_cube parts compile alone in env step 29 s, update 33 s, act 1.5 s
     # (benchmarks/results/2026-12-14-cpu.jsonl), while the GPU chunk took over 170 s: the
     # GPU-only passes (GEMM autotuning, Triton) are the suspects. Each process compiles the
     # env step, then the update, under one XLA setting; the three run side by side (compiles

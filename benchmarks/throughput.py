@@ -82,14 +82,19 @@ def _block(tree):
     return tree
 
 
-def update_flops(setup, state) -> float:
-    """FLOPs of one ``Agent.update`` of one seed on a replay batch of the run's shape."""
+def replay_batch_shape(setup, replay, key):
+    """Shapes of one seed's replay batch (``replay``, ``key``: that seed's, arrays or shapes)."""
     from scaffolder_jax import replay as replay_lib
 
+    return jax.eval_shape(lambda r, k: replay_lib.sample(r, k, setup.schedule.batch_size,
+                                                         setup.schedule.batch_length),
+                          replay, key)
+
+
+def update_flops(setup, state) -> float:
+    """FLOPs of one ``Agent.update`` of one seed on a replay batch of the run's shape."""
     one = jax.tree.map(lambda x: x[0], state)
-    batch = jax.eval_shape(lambda r, k: replay_lib.sample(r, k, setup.schedule.batch_size,
-                                                          setup.schedule.batch_length),
-                           one.replay, one.rng)
+    batch = replay_batch_shape(setup, one.replay, one.rng)
     return count_flops(lambda s, b, k: setup.agent.update(s, b, k, 0), one.agent, batch, one.rng)
 
 

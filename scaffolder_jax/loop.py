@@ -652,6 +652,17 @@ def _silent(message: str) -> None:
     del message
 
 
+def run_lowerings(setup: Setup, abstract_state: RunState) -> dict:
+    """"chunk", "prefill", "evaluate" -> a function lowering that program at the run state's
+    abstract shapes (what ``compile_run`` compiles; ``benchmarks.compile_parts`` times them)."""
+    iters = jax.ShapeDtypeStruct((), jnp.int32)
+    keys = jax.ShapeDtypeStruct((len(setup.run.seeds), 2), jnp.uint32)
+    step = jax.ShapeDtypeStruct((), jnp.int32)
+    return {"chunk": lambda: make_train_chunk(setup).lower(abstract_state, iters),
+            "prefill": lambda: make_prefill(setup).lower(abstract_state),
+            "evaluate": lambda: make_evaluate(setup).lower(abstract_state.agent, keys, step)}
+
+
 def compile_run(setup: Setup, abstract_state: RunState, report=_silent) -> Compiled:
     """Compile prefill, chunk and evaluation ahead of time (timed separately from training).
 
@@ -662,14 +673,8 @@ def compile_run(setup: Setup, abstract_state: RunState, report=_silent) -> Compi
     ``wall``, the time taken. ``report(message)`` hears of each phase as it ends, so a run
     stopped during a long compile still says where its time went."""
     start = time.perf_counter()
-    iters = jax.ShapeDtypeStruct((), jnp.int32)
-    keys = jax.ShapeDtypeStruct((len(setup.run.seeds), 2), jnp.uint32)
-    step = jax.ShapeDtypeStruct((), jnp.int32)
-    lowerings = {"chunk": lambda: make_train_chunk(setup).lower(abstract_state, iters),
-                 "prefill": lambda: make_prefill(setup).lower(abstract_state),
-                 "evaluate": lambda: make_evaluate(setup).lower(abstract_state.agent, keys, step)}
     lowered, seconds = {}, {}
-    for name, lower in lowerings.items():
+    for name, lower in run_lowerings(setup, abstract_state).items():
         began = time.perf_counter()
         lowered[name] = lower()
         seconds[f"lower_{name}"] = time.perf_counter() - began
