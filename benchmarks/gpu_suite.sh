@@ -8,7 +8,7 @@
 # The plan for the next lent session, in this order (each stands on its own; learn_side and
 # compile_pair ran on 2026-12-14, third session):
 #   bash benchmarks/gpu_suite.sh compile_next   # issue 7: large time to first step, 2 settings; dreamerv3
-#   bash benchmarks/gpu_suite.sh train_small    # the small-size targets, 4 side by side
+#   bash benchmarks/gpu_suite.sh train_small    # the small-size targets and host loop, 5 side by side
 #   bash benchmarks/gpu_suite.sh compile_parts  # each part's GPU compile, 3 XLA settings
 # Older stages:
 #   bash benchmarks/gpu_suite.sh train_side|envs_side|learn_side
@@ -149,12 +149,15 @@ case "${1:-envs}" in
       "nav_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $NAV" \
       "nav_noautotune|env XLA_FLAGS=--xla_gpu_autotune_level=0 $NAV"
     ;;
-  train_small)  # issue 7's small-size targets, four processes (not eight) side by side
+  train_small)  # issue 7's small-size targets, five processes (not eight) side by side; the
+    # host loop keeps the card from its first timed part to its end (sticky), so its fused
+    # chunk compiles while no other process is timing
     together ${SIDE_LIMIT:-540} \
       "$PICK_SMALL" \
       "$SEEDS_1" \
       "$SEEDS_8" \
-      "$DREAMER_1"
+      "$DREAMER_1" \
+      "$HOST_LOOP"
     ;;
   train_core)  # issue 7's targets only, when the device time left holds one short call; the
     # large run also with the observe scan's weight gradients inside its loop (plain autodiff),
