@@ -105,6 +105,30 @@ def peak_memory_gb() -> float | None:
     return stats["peak_bytes_in_use"] / 1e9
 
 
+_CACHE_EVENTS = {"/jax/compilation_cache/compile_requests_use_cache": "compile_cache_requests",
+                 "/jax/compilation_cache/cache_hits": "compile_cache_hits"}
+
+
+@contextlib.contextmanager
+def compile_cache_counts():
+    """Count, while the block runs, the compiles that consulted JAX's persistent compilation
+    cache and those it answered; yields ``{"compile_cache_dir", "compile_cache_requests",
+    "compile_cache_hits"}``, filled in as compiles end (any thread). A time to first step
+    means something different cold and warm: the record must say which it was."""
+    counts = {"compile_cache_dir": jax.config.jax_compilation_cache_dir or None,
+              **{name: 0 for name in _CACHE_EVENTS.values()}}
+
+    def listener(event, **_):
+        if event in _CACHE_EVENTS:
+            counts[_CACHE_EVENTS[event]] += 1   # += on a dict entry is atomic under the GIL
+
+    jax.monitoring.register_event_listener(listener)
+    try:
+        yield counts
+    finally:
+        jax.monitoring.unregister_event_listener(listener)
+
+
 def append_record(record: dict, path) -> None:
     """Append ``record`` as one JSON line to ``path``, creating its folders."""
     path = pathlib.Path(path)

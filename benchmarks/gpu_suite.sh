@@ -9,6 +9,7 @@
 # compile_pair ran on 2026-12-14, third session):
 #   bash benchmarks/gpu_suite.sh compile_next   # issue 7: large time to first step, 2 settings; dreamerv3
 #   bash benchmarks/gpu_suite.sh train_small    # the small-size targets and host loop, 5 side by side
+#   bash benchmarks/gpu_suite.sh compile_warm   # the large run alone: cold, then warm cache
 #   bash benchmarks/gpu_suite.sh compile_parts  # each part's GPU compile, 3 XLA settings
 # Older stages:
 #   bash benchmarks/gpu_suite.sh train_side|envs_side|learn_side
@@ -120,6 +121,16 @@ case "${1:-envs}" in
       "$CUBE_LARGE" \
       "cube_large_llvm_parallel|env XLA_FLAGS=--xla_gpu_enable_llvm_module_compilation_parallelism=true ${CUBE_LARGE#*|}" \
       "dreamer_large|$tp --env=blind_cube --method=dreamerv3 --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3"
+    ;;
+  compile_warm)  # issue 7: the large run's time to first step alone on the card, cold (empty
+    # persistent compilation cache), then the same run again with the cache the first filled:
+    # what a repeated or resumed run waits (experiments.run keeps a cache by default). Each
+    # record carries compile_cache_requests and compile_cache_hits, which tell the two apart.
+    export JAX_COMPILATION_CACHE_DIR=/tmp/xla_cache
+    rm -rf "$JAX_COMPILATION_CACHE_DIR"
+    stage ${COLD_LIMIT:-380} ${CUBE_LARGE#*|}
+    stage ${WARM_LIMIT:-180} ${CUBE_LARGE#*|}
+    unset JAX_COMPILATION_CACHE_DIR
     ;;
   compile_pair)  # compile_flags cut to two runs for a short call (under 8 minutes of device
     # time left): the large run under the default and without autotuning, side by side

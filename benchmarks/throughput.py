@@ -8,6 +8,10 @@ What is measured, per configuration:
   compilation of prefill and chunk, and the first chunk itself): the user's time to first step.
 - ``env_steps_per_s`` / ``updates_per_s``: over ``--chunks`` further chunks after that, each
   ending in ``block_until_ready``; aggregates over all seeds (per seed: divide by ``seeds``).
+- ``compile_cache_dir``, ``compile_cache_requests``, ``compile_cache_hits``: JAX's persistent
+  compilation cache (set with ``JAX_COMPILATION_CACHE_DIR``; none by default) and how many of
+  the measurement's compiles consulted it and were answered from it. A warm cache makes
+  ``compile_s`` the time to first step of a repeated or resumed run, which skips compiling.
 - ``peak_mem_gb``: the device allocator's peak (``memory_stats``), where the backend has one.
 - ``tflops``: achieved matmul TFLOP/s. The FLOPs of one training iteration (K batched env steps
   and U updates, for all seeds) are counted analytically from the chunk's jaxpr by
@@ -160,12 +164,13 @@ def main(argv=None) -> int:
         experiment = run_cli.parse_args(
             experiment_argv(args, method, size, ratio, seeds, num_envs, extra))
         setup = run_cli.build(experiment)
-        result = measure(setup, args.chunks)
+        with common.compile_cache_counts() as cache:
+            result = measure(setup, args.chunks)
         record = {
             "date": time.strftime("%Y-%m-%d", time.gmtime()), "card": common.card_name(),
             "env": args.env, "method": method, "size": experiment.size,
             "train_ratio": float(setup.run.train_ratio), "seeds": len(setup.run.seeds),
-            "num_envs": setup.run.num_envs, **result,
+            "num_envs": setup.run.num_envs, **result, **cache,
             "command": common.command_line(), "git_sha": common.git_sha(),
             "bench": "throughput", "configs": args.configs, "overrides": list(extra),
             "xla_flags": os.environ.get("XLA_FLAGS", "")}

@@ -2,20 +2,30 @@
 
 import json
 
+import jax
+
 from benchmarks import throughput
 
 FIELDS = {"date": str, "card": str, "env": str, "method": str, "size": str,
           "train_ratio": float, "seeds": int, "num_envs": int, "env_steps_per_s": float,
           "updates_per_s": float, "compile_s": float, "tflops": float, "command": str,
-          "git_sha": str, "xla_flags": str, "compile_parts_s": dict}
+          "git_sha": str, "xla_flags": str, "compile_parts_s": dict,
+          "compile_cache_requests": int, "compile_cache_hits": int}
 
 
-def test_throughput_writes_one_complete_record(tmp_path, capsys):
+def test_throughput_writes_complete_records_and_counts_cache_hits(tmp_path, capsys):
+    # the same configuration twice, so the second finds in the persistent compilation cache
+    # (the tests', conftest.py) what the first compiled
     argv = ["--env=blind_nav", "--method=dreamerv3", "--configs=debug", "--chunks=1",
-            f"--out={tmp_path}"]
+            "--seeds=1,1", f"--out={tmp_path}"]
     assert throughput.main(argv) == 0
     (path,) = tmp_path.glob("*.jsonl")
-    (record,) = [json.loads(line) for line in path.read_text().splitlines()]
+    record, again = [json.loads(line) for line in path.read_text().splitlines()]
+    assert record["compile_cache_dir"] == again["compile_cache_dir"] == \
+        jax.config.jax_compilation_cache_dir
+    for measured in (record, again):   # chunk, prefill, evaluation and initialiser at least
+        assert measured["compile_cache_requests"] >= 4
+    assert again["compile_cache_hits"] >= max(1, record["compile_cache_hits"])
     for name, kind in FIELDS.items():
         assert isinstance(record[name], kind), (name, record[name])
     assert "peak_mem_gb" in record   # None on CPU, a float on GPUs
