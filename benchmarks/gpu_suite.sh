@@ -7,7 +7,7 @@
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
 # The plan for the next lent session, in this order (each stands on its own; learn_side and
 # compile_pair ran on 2026-12-14, third session):
-#   bash benchmarks/gpu_suite.sh compile_next   # issue 7: large time to first step, 2 settings; dreamerv3
+#   bash benchmarks/gpu_suite.sh compile_next   # issue 7: large time to first step, 3 settings; dreamerv3
 #   bash benchmarks/gpu_suite.sh train_small    # the small-size targets and host loop, 5 side by side
 #   bash benchmarks/gpu_suite.sh compile_warm   # the large run alone: cold, then warm cache
 #   bash benchmarks/gpu_suite.sh compile_parts  # each part's GPU compile, 3 XLA settings
@@ -113,13 +113,15 @@ case "${1:-envs}" in
   compile_next)  # issue 7, first in the next session's plan: the time to first step after
     # compile_run overlapped lowering with compiling and took in the initialiser (2026-12-14,
     # git after 9de19ce), under the default and with XLA splitting each GPU module into LLVM
-    # modules compiled in parallel threads (the host has 16 cores); the noautotune run of
-    # 2026-12-14 saved 14% of the chunk's compile only. Also dreamerv3 large, for the measured
+    # modules compiled in parallel threads (the host has 16 cores), and with cuBLAS for every
+    # GEMM (no Triton GEMM kernels to generate and compile); the noautotune run of 2026-12-14
+    # saved 14% of the chunk's compile only. Also dreamerv3 large, for the measured
     # dreamerv3/scaffolder per-update cost (analytic: 2.66x the FLOPs, 1.45x the latency
     # floor). Side by side behind the barrier: the records' conditions must say so.
     together ${SIDE_LIMIT:-560} \
       "$CUBE_LARGE" \
       "cube_large_llvm_parallel|env XLA_FLAGS=--xla_gpu_enable_llvm_module_compilation_parallelism=true ${CUBE_LARGE#*|}" \
+      "cube_large_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false ${CUBE_LARGE#*|}" \
       "dreamer_large|$tp --env=blind_cube --method=dreamerv3 --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3"
     ;;
   compile_warm)  # issue 7: the large run's time to first step alone on the card, cold (empty
