@@ -172,6 +172,13 @@ case "${1:-envs}" in
       "$DREAMER_1" \
       "$HOST_LOOP"
     ;;
+  train_quick)  # train_small without the host loop, for a call cut short by the device time left
+    together ${SIDE_LIMIT:-400} \
+      "$PICK_SMALL" \
+      "$SEEDS_1" \
+      "$SEEDS_8" \
+      "$DREAMER_1"
+    ;;
   train_core)  # issue 7's targets only, when the device time left holds one short call; the
     # large run also with the observe scan's weight gradients inside its loop (plain autodiff),
     # and the RSSM floor both ways (rssm.hoist_weight_grads: on by default from CPU timings;
