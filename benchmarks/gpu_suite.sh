@@ -148,7 +148,7 @@ case "${1:-envs}" in
     # env step, then the update, under one XLA setting; the three run side by side (compiles
     # only, so no barrier: the 16 host cores hold them, and the two that autotune share the
     # card for it, which the record's conditions must say).
-    CP="python3 -m benchmarks.compile_parts --out $out --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --num_envs=256 --parts=env_step,update"
+    CP="python3 -m benchmarks.compile_parts --out $out --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --num_envs=256 --parts=${PARTS:-env_step,update}"
     together ${SIDE_LIMIT:-300} \
       "parts|$CP" \
       "parts_notriton|env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false $CP" \
