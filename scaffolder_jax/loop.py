@@ -204,13 +204,36 @@ def _init_one(setup: Setup, key: jax.Array) -> RunState:
         counters={name: jnp.zeros((), jnp.int32) for name in COUNTERS})
 
 
+def _over_seeds(fn, in_axes=0):
+    """``jax.vmap(fn, in_axes)`` over the leading seed axis, but a single seed runs ``fn`` on its
+    slice and gets the axis put back. Same values, same program up to size-1 axes; it lowers
+    faster, since vmap's batching rules run for every traced primitive even at size 1 (CPU, large
+    blind_cube chunk: 39 s against 27 s), and lowering is on the path to the first step (the
+    chunk's compile starts when its lowering ends; with a warm compilation cache it is the whole
+    compile phase). Decided from the argument shapes at trace time, so one function serves any
+    seed count."""
+    vmapped = jax.vmap(fn, in_axes=in_axes)
+
+    def over_seeds(*args):
+        axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
+        sizes = {x.shape[0] for arg, axis in zip(args, axes) if axis == 0
+                 for x in jax.tree.leaves(arg)}
+        if sizes != {1}:
+            return vmapped(*args)
+        one = [jax.tree.map(lambda x: x[0], arg) if axis == 0 else arg
+               for arg, axis in zip(args, axes)]
+        return jax.tree.map(lambda x: x[None], fn(*one))
+
+    return over_seeds
+
+
 def seed_keys(seeds) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
 
 
 def _shapes(setup: Setup, seeds=None):
     keys = seed_keys(setup.run.seeds if seeds is None else seeds)
-    return jax.eval_shape(jax.vmap(functools.partial(_init_one, setup)), keys)
+    return jax.eval_shape(_over_seeds(functools.partial(_init_one, setup)), keys)
 
 
 def _along_envs(mesh, num_envs: int, env_axis: int, subtree, where: str):
@@ -256,7 +279,7 @@ def _replicated(setup: Setup):
 
 @functools.lru_cache(maxsize=8)
 def _jitted_init(setup: Setup):
-    init = jax.vmap(functools.partial(_init_one, setup))
+    init = _over_seeds(functools.partial(_init_one, setup))
     if setup.mesh is None:
         return jax.jit(init)
     # Created in place, shard by shard: the whole state never has to fit on one device.
@@ -373,7 +396,7 @@ def _state_jit(setup: Setup, fn, in_rest=(), out_rest=None):
 
 def make_prefill(setup: Setup):
     """jit(vmap over seeds) of the random-action prefill (spec §5.3 step 1)."""
-    return _state_jit(setup, jax.vmap(functools.partial(_prefill_one, setup)))
+    return _state_jit(setup, _over_seeds(functools.partial(_prefill_one, setup)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -452,7 +475,7 @@ def make_train_chunk(setup: Setup):
     ``schedule.chunk_env_steps`` env steps and ``schedule.chunk_updates`` updates); the state is
     donated. ``outputs`` holds, per seed, the mean of every update metric over the chunk and
     ``collect/<policy>/{episodes, return_sum, score_sum, length_sum}`` (sums over the chunk)."""
-    chunk = jax.vmap(functools.partial(_chunk_one, setup), in_axes=(0, None))
+    chunk = _over_seeds(functools.partial(_chunk_one, setup), in_axes=(0, None))
     return _state_jit(setup, chunk, in_rest=(_replicated(setup),), out_rest=seeds_sharding(setup))
 
 
@@ -543,7 +566,7 @@ def make_evaluate(setup: Setup):
     """jit(vmap over seeds): ``evaluate(agent_states, keys, env_step) -> (results, frames)``;
     ``results[policy][k]``: (seeds, eval_episodes); ``frames``: env 0's states and a visibility
     mask (until its first episode ends) when videos are recorded, else None."""
-    evaluate = jax.vmap(functools.partial(_evaluate_one, setup), in_axes=(0, 0, None))
+    evaluate = _over_seeds(functools.partial(_evaluate_one, setup), in_axes=(0, 0, None))
     if setup.mesh is None:
         return jax.jit(evaluate)
     return jax.jit(evaluate, out_shardings=seeds_sharding(setup), in_shardings=(

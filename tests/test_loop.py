@@ -134,6 +134,49 @@ def test_seed_axis_leads_every_leaf_and_seeds_differ(straight_run):
     assert any(not np.array_equal(p[0], p[1]) for p in params)
 
 
+def test_a_single_seed_runs_unbatched_and_several_under_vmap():
+    def reduced_shapes(seeds):
+        fn = loop._over_seeds(lambda x, scale: jnp.sum(x) * scale, in_axes=(0, None))
+        jaxpr = jax.make_jaxpr(fn)(jnp.ones((seeds, 3)), 2.0)
+        return [eqn.invars[0].aval.shape for eqn in jaxpr.eqns if eqn.primitive.name ==
+                "reduce_sum"]
+
+    assert reduced_shapes(1) == [(3,)]       # one seed: the function sees that seed's slice
+    assert reduced_shapes(2) == [(2, 3)]     # several: vmap batches it
+    fn = loop._over_seeds(lambda x, scale: (jnp.sum(x) * scale, {"x": x}), in_axes=(0, None))
+    for seeds in (1, 2):
+        x = jnp.arange(seeds * 3.0).reshape(seeds, 3)
+        total, tree = fn(x, 2.0)
+        np.testing.assert_array_equal(total, 2.0 * x.sum(axis=1))
+        np.testing.assert_array_equal(tree["x"], x)
+
+
+def test_one_seed_alone_trains_as_that_seed_among_two(straight_run):
+    """Seed 0 alone (unbatched programs, loop._over_seeds) against seed 0 of the two-seed run
+    (vmapped): the same transitions and counters exactly, the same parameters to float
+    rounding. Bit-identity across seed counts never held: XLA orders the reductions of batched
+    and unbatched matmuls differently (with vmap at one seed too, 119 of 194 leaves differed
+    in their last bits after 4 chunks)."""
+    alone = cli.build(cli.parse_args([arg for arg in ARGS if not arg.startswith("--seeds")] +
+                                     ["--seeds=1"]))
+    state = loop.make_prefill(alone)(loop.init_run_state(alone))
+    chunk = loop.make_train_chunk(alone)
+    for _ in range(NUM_CHUNKS):
+        state, _ = chunk(state, loop.full_chunk(alone))
+    _, two_seeds, _ = straight_run
+    state = jax.device_get(state)
+    for part in ("replay", "counters", "env", "explore"):
+        for one, two in zip(jax.tree.leaves(getattr(state, part)),
+                            jax.tree.leaves(getattr(two_seeds, part))):
+            assert one.shape == (1,) + two.shape[1:]
+            if np.issubdtype(one.dtype, np.floating):
+                np.testing.assert_allclose(one[0], two[0], rtol=1e-5, atol=1e-5)
+            else:
+                np.testing.assert_array_equal(one[0], two[0])
+    for one, two in zip(jax.tree.leaves(state.agent), jax.tree.leaves(two_seeds.agent)):
+        np.testing.assert_allclose(one[0], two[0], rtol=1e-4, atol=1e-6)
+
+
 def test_chunk_outputs_carry_agent_metrics_and_episode_stats(straight_run):
     _, _, outputs = straight_run
     out = outputs[-1]
