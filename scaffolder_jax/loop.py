@@ -206,12 +206,13 @@ def _init_one(setup: Setup, key: jax.Array) -> RunState:
 
 def _over_seeds(fn, in_axes=0):
     """``jax.vmap(fn, in_axes)`` over the leading seed axis, but a single seed runs ``fn`` on its
-    slice and gets the axis put back. Same values, same program up to size-1 axes; it lowers
-    faster, since vmap's batching rules run for every traced primitive even at size 1 (CPU, large
-    blind_cube chunk: 39 s against 27 s), and lowering is on the path to the first step (the
-    chunk's compile starts when its lowering ends; with a warm compilation cache it is the whole
-    compile phase). Decided from the argument shapes at trace time, so one function serves any
-    seed count."""
+    slice and gets the axis put back. The same computation, to float rounding (XLA may order a
+    batched and an unbatched reduction differently, as it does for different seed counts). It
+    lowers faster, since vmap's batching rules run for every traced primitive even at size 1
+    (CPU, large blind_cube chunk: 31.2 s against 36.5 s), and lowering is on the path to the
+    first step: the chunk's compile starts when its lowering ends, and with a warm compilation
+    cache the lowerings are the whole compile phase. Decided from the argument shapes at trace
+    time, so one function serves any seed count."""
     vmapped = jax.vmap(fn, in_axes=in_axes)
 
     def over_seeds(*args):
