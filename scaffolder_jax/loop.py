@@ -396,7 +396,7 @@ def _state_jit(setup: Setup, fn, in_rest=(), out_rest=None):
 
 
 def make_prefill(setup: Setup):
-    """jit(vmap over seeds) of the random-action prefill (spec §5.3 step 1)."""
+    """jit(over seeds, `_over_seeds`) of the random-action prefill (spec §5.3 step 1)."""
     return _state_jit(setup, _over_seeds(functools.partial(_prefill_one, setup)))
 
 
@@ -471,7 +471,7 @@ def _chunk_one(setup: Setup, state: RunState, num_iters: jax.Array) -> tuple[Run
 
 
 def make_train_chunk(setup: Setup):
-    """jit(vmap over seeds) of one chunk: ``chunk(state, num_iters) -> (state, outputs)``, with
+    """jit(over seeds, `_over_seeds`) of one chunk: ``chunk(state, num_iters) -> (state, outputs)``, with
     ``num_iters`` an int32 scalar (``setup.schedule.iters_per_chunk`` for a full chunk of
     ``schedule.chunk_env_steps`` env steps and ``schedule.chunk_updates`` updates); the state is
     donated. ``outputs`` holds, per seed, the mean of every update metric over the chunk and
@@ -564,7 +564,7 @@ def _evaluate_one(setup: Setup, agent_state, key, env_step):
 
 
 def make_evaluate(setup: Setup):
-    """jit(vmap over seeds): ``evaluate(agent_states, keys, env_step) -> (results, frames)``;
+    """jit(over seeds, `_over_seeds`): ``evaluate(agent_states, keys, env_step) -> (results, frames)``;
     ``results[policy][k]``: (seeds, eval_episodes); ``frames``: env 0's states and a visibility
     mask (until its first episode ends) when videos are recorded, else None."""
     evaluate = _over_seeds(functools.partial(_evaluate_one, setup), in_axes=(0, 0, None))
