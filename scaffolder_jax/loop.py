@@ -2,7 +2,7 @@
 
 One ``RunState`` pytree holds everything a run changes: the agent's train state, the batched env
 state, the acting carry, the per-env policy flag, the replay, the rng and integer counters.
-Independent seeds are its leading axis on every leaf (``jax.vmap`` over seeds). On several
+Independent seeds are its leading axis on every leaf (``jax.vmap`` over seeds; one seed runs unbatched). On several
 devices (``run.devices``) that axis is sharded over the ``seeds`` axis of a ``jax.sharding.Mesh``
 (``scaffolder_jax.distributed``), optionally each seed's envs and replay over its ``envs`` axis
 (``run.env_devices``); the jitted functions below declare that layout for their inputs and
