@@ -4,8 +4,9 @@
         --train_ratio=16 --seeds=1 --num_envs=4 [--chunks=3] [--configs=...] [--run.x=... ...]
 
 What is measured, per configuration:
-- ``compile_s``: wall time from nothing to the end of the first chunk (initialisation, prefill,
-  compilation of prefill and chunk, and the first chunk itself): the user's time to first step.
+- ``compile_s``: wall time from nothing to the end of the first chunk (compilation of every
+  program, initialisation and prefill, which run while the chunk compiles, and the first chunk
+  itself): the user's time to first step.
 - ``env_steps_per_s`` / ``updates_per_s``: over ``--chunks`` further chunks after that, each
   ending in ``block_until_ready``; aggregates over all seeds (per seed: divide by ``seeds``).
 - ``compile_cache_dir``, ``compile_cache_requests``, ``compile_cache_hits``: JAX's persistent
@@ -109,24 +110,25 @@ def _progress(message: str) -> None:
 
 
 def measure(setup, num_chunks: int) -> dict:
-    """Compile prefill and chunk ahead of time, then (in the device turn) prefill, one untimed
-    chunk and ``num_chunks`` timed ones. ``compile_s`` is the time to the end of the first chunk,
-    less any wait for the device turn."""
+    """Compile as ``experiments.run`` does for a new run (evaluation and initialiser
+    included), initialise and prefill while the chunk compiles, then (in the device turn) one
+    untimed chunk and ``num_chunks`` timed ones. ``compile_s`` is the time to the end of the
+    first chunk, less any wait for the device turn."""
     from scaffolder_jax import loop
 
     start = time.perf_counter()
-    # as experiments.run does for a new run: evaluation and initialiser included
     compiled = loop.compile_run(setup, loop.abstract_run_state(setup), report=_progress,
                                 fresh=True)
-    state = loop.init_run_state(setup, init=compiled.init)
-    prefill, chunk = compiled.prefill, compiled.chunk
+    state = _block(compiled.prefill(loop.init_run_state(setup, init=compiled.init)))
     chunk_fn = loop.make_train_chunk(setup)
     full = loop.full_chunk(setup)
+    # every program, the evaluation's too, before any timing: no compile (nor its GEMM
+    # autotuning on the card) runs beside a timed chunk
     _progress("compiled " + ", ".join(f"{k} {v:.1f} s" for k, v in compiled.seconds.items()))
+    chunk = compiled.chunk
     seeds = len(setup.run.seeds)
     schedule = setup.schedule
     with common.device_turn() as waited:
-        state = _block(prefill(state))
         state, _ = _block(chunk(state, full))
         compile_s = time.perf_counter() - start - waited
         _progress(f"first chunk done, time to first step {compile_s:.1f} s (waited {waited:.1f} s "

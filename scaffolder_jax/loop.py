@@ -618,8 +618,8 @@ def tree_bytes(tree) -> int:
 
 
 def memory_plan(abstract_state: RunState, compiled_chunk=None) -> dict:
-    """Bytes per device of the run state (replay and agent separately) and of the chunk's
-    temporaries."""
+    """Bytes per device of the run state (abstract or allocated; replay and agent separately)
+    and of the chunk's temporaries."""
     plan = {"replay": tree_bytes(abstract_state.replay), "agent": tree_bytes(abstract_state.agent),
             "state": tree_bytes(abstract_state), "temp": 0}
     if compiled_chunk is not None:
@@ -658,20 +658,30 @@ def check_memory(plan: dict, limit: int | None, fraction: float = 0.9) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass
 class Compiled:
-    prefill: Any
-    chunk: Any
-    evaluate: Any
-    render: Any
-    seconds: dict
-    init: Any = None       # the fresh-state initialiser (None when the run resumes)
+    """The run's programs, each compiling in its own thread: reading ``prefill``, ``chunk``,
+    ``evaluate`` or ``init`` waits for that program only. A new run thus initialises, evaluates
+    and prefills while the chunk, the longest compile, is still compiling, and those steps are
+    off the path to the first chunk. ``seconds`` waits for every program (``wall``: the time
+    from the first lowering to the last compile's end)."""
 
+    def __init__(self, futures: dict, seconds: dict, ended: dict, render, start: float):
+        self._futures, self._seconds, self._ended = futures, seconds, ended
+        self.render, self._start = render, start
 
-def _timed_compile(lowered) -> tuple[Any, float]:
-    start = time.perf_counter()
-    compiled = lowered.compile()
-    return compiled, time.perf_counter() - start
+    def _result(self, name: str):
+        return self._futures[name].result() if name in self._futures else None
+
+    prefill = property(lambda self: self._result("prefill"))
+    chunk = property(lambda self: self._result("chunk"))
+    evaluate = property(lambda self: self._result("evaluate"))
+    init = property(lambda self: self._result("init"))  # None when the run resumes
+
+    @property
+    def seconds(self) -> dict:
+        for future in self._futures.values():
+            future.result()
+        return {**self._seconds, "wall": max(self._ended.values()) - self._start}
 
 
 def _silent(message: str) -> None:
@@ -679,53 +689,60 @@ def _silent(message: str) -> None:
 
 
 def run_lowerings(setup: Setup, abstract_state: RunState, fresh: bool = False) -> dict:
-    """"chunk", "prefill", "evaluate" (and with ``fresh`` "init") -> a function lowering that
-    program at the run state's abstract shapes, the longest compile first (what
-    ``compile_run`` compiles; ``benchmarks.compile_parts`` times them)."""
+    """"chunk", then "init" (only with ``fresh``), "evaluate", "prefill" -> a function lowering
+    that program at the run state's abstract shapes: the longest compile first, then in the
+    order a new run uses them (what ``compile_run`` compiles; ``benchmarks.compile_parts``
+    times them)."""
     iters = jax.ShapeDtypeStruct((), jnp.int32)
     keys = jax.ShapeDtypeStruct((len(setup.run.seeds), 2), jnp.uint32)
     step = jax.ShapeDtypeStruct((), jnp.int32)
-    lowerings = {"chunk": lambda: make_train_chunk(setup).lower(abstract_state, iters),
-                 "prefill": lambda: make_prefill(setup).lower(abstract_state),
-                 "evaluate": lambda: make_evaluate(setup).lower(abstract_state.agent, keys, step)}
+    lowerings = {"chunk": lambda: make_train_chunk(setup).lower(abstract_state, iters)}
     if fresh:
         lowerings["init"] = lambda: _jitted_init(setup).lower(keys)
+    lowerings["evaluate"] = lambda: make_evaluate(setup).lower(abstract_state.agent, keys, step)
+    lowerings["prefill"] = lambda: make_prefill(setup).lower(abstract_state)
     return lowerings
 
 
 def compile_run(setup: Setup, abstract_state: RunState, report=_silent,
                 fresh: bool = False) -> Compiled:
-    """Compile prefill, chunk and evaluation ahead of time (timed separately from training),
-    and with ``fresh`` the initialiser of a new run state too (``Compiled.init``).
+    """Start compiling chunk, evaluation and prefill ahead of time (timed separately from
+    training), and with ``fresh`` the initialiser of a new run state too (``Compiled.init``).
 
-    Tracing needs the interpreter, so the programs are lowered one after another, the chunk
-    (the longest compile) first; XLA compiles without holding it, so each compile starts in its
-    own thread as soon as its lowering ends and the time to the first chunk is about the
-    chunk's lowering plus its compile, not the sum of every lowering plus the longest compile
-    (on the H100, large blind_cube: lowerings 25 + 14 + 21 s, chunk compile 194 s, and the
-    initialiser compiled after all of them). ``seconds`` holds each lowering's and compile's
-    own duration (the compiles overlap) and ``wall``, the time taken. ``report(message)`` hears
-    of each phase as it ends, so a run stopped during a long compile still says where its time
-    went."""
+    Tracing needs the interpreter, so the programs are lowered here one after another, the
+    chunk first; XLA compiles without holding it, so each compile starts in its own thread as
+    soon as its lowering ends, and this returns once the last lowering has ended, the compiles
+    still running (see ``Compiled``). The time to the first chunk is then about the chunk's
+    lowering plus its compile (on the H100, large blind_cube: chunk lowering 25 s, compile
+    194 s), not the sum of every lowering, the longest compile, and the initialiser, the first
+    evaluation and the prefill run one after another. ``seconds`` holds each lowering's and
+    compile's own duration (the compiles overlap). ``report(message)`` hears of each phase as it
+    ends, from the compiling thread, so a run stopped during a long compile still says where
+    its time went."""
     start = time.perf_counter()
+    seconds, ended, futures = {}, {}, {}
     lowerings = run_lowerings(setup, abstract_state, fresh)
-    seconds, results, futures = {}, {}, {}
-    with concurrent.futures.ThreadPoolExecutor(len(lowerings)) as pool:
-        for name, lower in lowerings.items():
-            began = time.perf_counter()
-            lowered = lower()
-            seconds[f"lower_{name}"] = time.perf_counter() - began
-            report(f"lowered {name} in {seconds[f'lower_{name}']:.1f} s")
-            futures[pool.submit(_timed_compile, lowered)] = name
-        for future in concurrent.futures.as_completed(futures):
-            name = futures[future]
-            results[name], seconds[name] = future.result()
-            report(f"compiled {name} in {seconds[name]:.1f} s "
-                   f"({time.perf_counter() - start:.1f} s since lowering began)")
-    seconds["wall"] = time.perf_counter() - start
+    # the threads end with their compiles; shutdown(wait=False) below only stops new work
+    pool = concurrent.futures.ThreadPoolExecutor(len(lowerings), "compile")
+
+    def compile_one(name, lowered):
+        began = time.perf_counter()
+        compiled = lowered.compile()
+        ended[name] = time.perf_counter()
+        seconds[name] = ended[name] - began
+        report(f"compiled {name} in {seconds[name]:.1f} s "
+               f"({ended[name] - start:.1f} s since lowering began)")
+        return compiled
+
+    for name, lower in lowerings.items():
+        began = time.perf_counter()
+        lowered = lower()
+        seconds[f"lower_{name}"] = time.perf_counter() - began
+        report(f"lowered {name} in {seconds[f'lower_{name}']:.1f} s")
+        futures[name] = pool.submit(compile_one, name, lowered)
+    pool.shutdown(wait=False)
     render = make_render(setup) if should_record(setup) else None
-    return Compiled(results["prefill"], results["chunk"], results["evaluate"], render,
-                    seconds, results.get("init"))
+    return Compiled(futures, seconds, ended, render, start)
 
 
 def host_counters(state: RunState) -> dict:
@@ -807,17 +824,24 @@ def _restore_or_init(setup: Setup, checkpointer, abstract_state, logger,
 
 
 def _prepare(setup: Setup, checkpointer, logger) -> tuple[Compiled, RunState]:
-    """Compile (timed), check device memory, then restore the newest checkpoint or start."""
+    """Start compiling, check that the run state fits the device, then restore the newest
+    checkpoint or initialise (both while the chunk still compiles)."""
     abstract = abstract_run_state(setup)
     fresh = checkpointer.latest_step() is None  # a resumed run needs no initialiser
     compiled = compile_run(setup, abstract, report=logger.print, fresh=fresh)
+    # the state alone, before it is allocated; the chunk's temporaries once it has compiled
+    check_memory(memory_plan(abstract), device_memory_limit(), setup.run.memory_fraction)
+    return compiled, _restore_or_init(setup, checkpointer, abstract, logger, compiled.init)
+
+
+def _await_compiled(setup: Setup, compiled: Compiled, state: RunState, logger) -> None:
+    """Wait for every program, log their times, check the chunk's memory plan."""
     logger.print("compile seconds (time to first chunk): " + ", ".join(
         f"{k} {v:.1f}" for k, v in compiled.seconds.items()))
-    plan = memory_plan(abstract, compiled.chunk)
+    plan = memory_plan(state, compiled.chunk)
     check_memory(plan, device_memory_limit(), setup.run.memory_fraction)
     logger.print(f"device memory plan: state {plan['state']:,} B (replay {plan['replay']:,} B), "
                  f"chunk temporaries {plan['temp']:,} B; {setup.schedule}")
-    return compiled, _restore_or_init(setup, checkpointer, abstract, logger, compiled.init)
 
 
 def iterations_until(setup: Setup, step: int, target: int) -> int:
@@ -881,6 +905,7 @@ def train(setup: Setup, logdir, logger=None) -> RunState | None:
     if counters["prefill_steps"][0] == 0:
         state = compiled.prefill(state)
         step = int(host_counters(state)["env_steps"][0])
+    _await_compiled(setup, compiled, state, logger)
     next_eval = (step // run.eval_every + 1) * run.eval_every
     last_save = time.monotonic()
     while step < run.steps:

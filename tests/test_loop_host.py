@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import jax
@@ -17,7 +18,7 @@ import pytest
 
 from scaffolder_jax import loop
 from scaffolder_jax.checkpoint import Checkpointer
-from scaffolder_jax.logger import read_jsonl
+from scaffolder_jax.logger import Logger, read_jsonl
 from tests.fake_agent import FakeAgent, FakeAgentConfig, TinyEnv
 
 ENV = TinyEnv()
@@ -139,6 +140,43 @@ def test_a_new_run_compiles_its_initialiser_beside_the_other_programs():
         np.testing.assert_array_equal(a, b)
     resumed = loop.compile_run(setup, abstract)   # a resumed run restores instead
     assert resumed.init is None and "init" not in resumed.seconds
+
+
+def test_a_new_run_evaluates_and_prefills_while_the_chunk_compiles(tmp_path, monkeypatch):
+    """The chunk's compile is held until the initial evaluation has been logged: a train() that
+    waited for every compile before running anything would wait here for the full 60 s."""
+    evaluated, seen = threading.Event(), {}
+    plain_lowerings = loop.run_lowerings
+
+    class HeldChunk:
+        def __init__(self, lowered):
+            self.lowered = lowered
+
+        def compile(self):
+            seen["evaluated_first"] = evaluated.wait(60)
+            return self.lowered.compile()
+
+    def held_lowerings(*args, **kwargs):
+        lowerings = plain_lowerings(*args, **kwargs)
+        lower_chunk = lowerings["chunk"]
+        return {**lowerings, "chunk": lambda: HeldChunk(lower_chunk())}
+
+    class Watching(Logger):
+        def print(self, message):
+            if message.startswith("eval at step 0"):
+                evaluated.set()
+            super().print(message)
+
+    monkeypatch.setattr(loop, "run_lowerings", held_lowerings)
+    setup = make_setup(steps=budget(1))
+    logger = Watching(tmp_path, setup.run.seeds, tensorboard=False)
+    state = loop.train(setup, tmp_path, logger)
+    logger.close()
+    assert seen == {"evaluated_first": True}
+    counters = jax.device_get(state.counters)
+    np.testing.assert_array_equal(counters["env_steps"], budget(1))
+    np.testing.assert_array_equal(counters["prefill_steps"],
+                                  setup.schedule.prefill_steps * setup.schedule.num_envs)
 
 
 @pytest.fixture(scope="module")
