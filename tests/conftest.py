@@ -17,3 +17,33 @@ import jax  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _module_fixture_group(item) -> str | None:
+    """The xdist group of a test that uses a module-scoped fixture of its own module: the
+    module, plus the fixture's parameter where it has one. README runs pytest with
+    ``--dist loadgroup``, which sends each group to one worker, so such a fixture (many take
+    minutes: a compiled env or agent, a training subprocess) is built once, not once on each
+    worker that gets one of its tests. Tests that share no fixture stay ungrouped and are
+    spread one by one."""
+    module = item.nodeid.split("::")[0]
+    shared = []
+    for name in item.fixturenames:
+        definitions = item._fixtureinfo.name2fixturedefs.get(name)
+        if definitions and definitions[-1].scope == "module" and definitions[-1].baseid == module:
+            params = getattr(item, "callspec", None)
+            shared.append(f"{name}={params.params[name]}" if params and name in params.params
+                          else name)
+    if not shared:
+        return None
+    parametrized = [entry for entry in shared if "=" in entry]
+    return ":".join([module, *sorted(parametrized)])
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            group = _module_fixture_group(item)
+            if group is not None:
+                item.add_marker(pytest.mark.xdist_group(group))

@@ -77,7 +77,10 @@ def _stepwise_rollout_fn(env, num_steps):
     return rollout
 
 
-@pytest.fixture(scope="module", params=list_envs())
+# one xdist worker per env (README runs pytest with --dist loadgroup): the fixture builds and
+# compiles its env once, instead of once on each worker that gets one of its tests
+@pytest.fixture(scope="module", params=[pytest.param(name, marks=pytest.mark.xdist_group(name))
+                                        for name in list_envs()])
 def run(request):
     if request.param in PHYSICS_PROFILE:
         num_envs, num_steps, overrides = PHYSICS_PROFILE[request.param]

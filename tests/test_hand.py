@@ -27,6 +27,10 @@ PARITY_STEPS, LONG_STEPS = 20, 100
 # 20 control steps (400 physics steps, the cube resting on the palm under small random targets)
 # the two drift apart by a few mrad / mm; over 100 steps against the original 20 iterations the
 # cube's orientation drifts by up to ~0.04 (seed 0).
+# with test_all_envs[blind_cube] on one xdist worker (README runs pytest with --dist
+# loadgroup): both compile the same two-env wrapped step, so the persistent compilation
+# cache serves the second
+pytestmark = pytest.mark.xdist_group("blind_cube")
 TOL_ROBOT = 0.03  # rad, any of the 24 hand joints
 TOL_OBJECT_POS = 0.005  # m
 TOL_OBJECT_QUAT = 0.05  # any quaternion component
