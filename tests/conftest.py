@@ -13,6 +13,7 @@ _CACHE = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
@@ -40,8 +41,8 @@ def _module_fixture_group(item) -> str | None:
     return ":".join([module, *sorted(parametrized)])
 
 
+@pytest.hookimpl(tryfirst=True)  # before xdist's hook, which reads the groups
 def pytest_collection_modifyitems(config, items):
-    import pytest
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             group = _module_fixture_group(item)

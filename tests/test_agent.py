@@ -291,6 +291,12 @@ CHECKS = {"scaffolder": check_scaffolder, "dreamerv3": check_dreamerv3,
           "no_scaff_repr": check_no_scaff_repr}
 
 
+def _shares_preset_run(method):
+    """The tests that read ``preset_run(method)`` share its cache: one xdist worker (README
+    runs pytest with --dist loadgroup), so the preset compiles once."""
+    return pytest.mark.xdist_group(f"preset-{method}")
+
+
 @functools.cache
 def preset_run(method):
     """(agent, compiled init, initial state, update, batch, state after 3 updates, metrics)."""
@@ -310,7 +316,8 @@ def preset_run(method):
     return agent, init, ts0, update, batch, ts, all_metrics
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", [pytest.param(method, marks=_shares_preset_run(method))
+                                    for method in METHODS])
 def test_preset(method):
     agent, _, ts0, update, batch, ts, all_metrics = preset_run(method)
     for metrics in all_metrics:
@@ -334,6 +341,7 @@ def test_preset(method):
     CHECKS[method](agent, ts, update, batch, all_metrics if method == "guided_obs" else metrics)
 
 
+@_shares_preset_run("no_scaff_explore")
 def test_vmap_over_seeds_equals_separate_runs():
     agent, init, _, update, _, _, _ = preset_run("no_scaff_explore")
     keys = jax.random.split(jax.random.PRNGKey(5), 2)

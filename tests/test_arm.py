@@ -339,6 +339,11 @@ def _stack(states):
     return jax.tree.map(lambda *leaves: np.stack(leaves), *states)
 
 
+def _shares_images_fn(name):
+    """The tests that read ``_images_fn(name)`` share its cache: one xdist worker."""
+    return pytest.mark.xdist_group(f"images-{name}")
+
+
 @functools.lru_cache(maxsize=None)
 def _images_fn(name):
     env = make(name)
@@ -360,7 +365,8 @@ def _placement(name, camera):
     return "table"
 
 
-@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("name", [pytest.param(name, marks=_shares_images_fn(name))
+                                  for name in TASKS])
 def test_every_camera_image_has_its_shape_and_shows_the_cube(name):
     env, images_fn = _images_fn(name)
     states = [c_data(env, cube, fingers=0.05) for pair in CUBE_PAIRS.values() for cube in pair]
@@ -375,6 +381,7 @@ def test_every_camera_image_has_its_shape_and_shows_the_cube(name):
         assert np.any(batch[index] != batch[index + 1]), f"{camera} does not see the cube move"
 
 
+@_shares_images_fn("occluded_pick_place")
 def test_occluded_front_camera_sees_the_bin_but_never_the_cube_on_the_table():
     env, images_fn = _images_fn("occluded_pick_place")
     camera = env.cameras["camera_front"]
@@ -432,6 +439,7 @@ def carry_grips(bin_dy):
 WRIST_BIN_FRACTION = 0.08
 
 
+@_shares_images_fn("wrist_pick_place")
 def test_wrist_camera_shows_the_bin_while_carrying_the_cube():
     """wrist_pick_place's target stream sees the scene only from the wrist (spec §5.9), so with
     the cube grasped its wrist view must show the bin it is carried to; at the spec's 0.10 m

@@ -146,6 +146,11 @@ def scaffolder(unroll: int) -> Agent:
     return Agent(config, VECTOR_SPEC, ActionSpec(ACTION))
 
 
+# the tests that read update_run share its cache: one xdist worker (README runs pytest with
+# --dist loadgroup), so each update compiles once
+SHARES_UPDATE_RUN = pytest.mark.xdist_group("unroll-update_run")
+
+
 @functools.cache
 def update_inputs():
     """The initial state (unrolling changes no parameter), a batch and a key."""
@@ -166,6 +171,7 @@ def update_run(unroll: int):
     return scans_in(traced.jaxpr), jax.device_get(metrics)
 
 
+@SHARES_UPDATE_RUN
 def test_update_unrolled_equals_rolled():
     _, metrics = update_run(2)
     _, metrics_ref = update_run(1)
@@ -178,6 +184,7 @@ def test_update_unrolled_equals_rolled():
                                    err_msg=name)
 
 
+@SHARES_UPDATE_RUN
 def test_update_imagination_scans_are_unrolled():
     """Both rollouts over H (pi+'s and NLI; forward and backward) run ``imag_unroll`` steps
     per iteration; both lambda returns (forward and backward) are unrolled whole (H steps per
@@ -191,6 +198,7 @@ def test_update_imagination_scans_are_unrolled():
     assert {length for length, _, _ in scans} <= {T, H}, scans
 
 
+@SHARES_UPDATE_RUN
 def test_update_observe_scan_is_unrolled():
     scans, _ = update_run(2)
     over_t = [scan for scan in scans if scan[0] == T]
