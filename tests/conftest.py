@@ -28,17 +28,14 @@ def _module_fixture_group(item) -> str | None:
     worker that gets one of its tests. Tests that share no fixture stay ungrouped and are
     spread one by one."""
     module = item.nodeid.split("::")[0]
-    shared = []
-    for name in item.fixturenames:
-        definitions = item._fixtureinfo.name2fixturedefs.get(name)
-        if definitions and definitions[-1].scope == "module" and definitions[-1].baseid == module:
-            params = getattr(item, "callspec", None)
-            shared.append(f"{name}={params.params[name]}" if params and name in params.params
-                          else name)
+    params = item.callspec.params if hasattr(item, "callspec") else {}
+    shared = [name for name in item.fixturenames
+              if (definitions := item._fixtureinfo.name2fixturedefs.get(name))
+              and definitions[-1].scope == "module" and definitions[-1].baseid == module]
     if not shared:
         return None
-    parametrized = [entry for entry in shared if "=" in entry]
-    return ":".join([module, *sorted(parametrized)])
+    return ":".join([module, *sorted(f"{name}={params[name]}" for name in shared
+                                     if name in params)])
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist's hook, which reads the groups

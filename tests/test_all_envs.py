@@ -78,7 +78,7 @@ def _stepwise_rollout_fn(env, num_steps):
 
 
 # one xdist worker per env (README runs pytest with --dist loadgroup): the fixture builds and
-# compiles its env once, instead of once on each worker that gets one of its tests
+# compiles its env once; the group is named after the env so that test_hand joins blind_cube's
 @pytest.fixture(scope="module", params=[pytest.param(name, marks=pytest.mark.xdist_group(name))
                                         for name in list_envs()])
 def run(request):

@@ -118,13 +118,13 @@ def _scripted_run(name):
     return env, jax.tree.map(np.asarray, inputs), first, jax.tree.map(np.asarray, records)
 
 
-def _scripted_group(name):
-    """One xdist worker per scripted run (README runs pytest with --dist loadgroup), so each
-    run is compiled and played once, not once per worker."""
+def _shares_scripted_run(name):
+    """The tests that read ``_scripted_run(name)`` share its cache: one xdist worker (README
+    runs pytest with --dist loadgroup), so each run is compiled and played once."""
     return pytest.mark.xdist_group(f"scripted-{name}")
 
 
-@pytest.fixture(scope="module", params=[pytest.param(name, marks=_scripted_group(name))
+@pytest.fixture(scope="module", params=[pytest.param(name, marks=_shares_scripted_run(name))
                                         for name in ("blind_pick", "wrist_pick_place")])
 def scripted(request):
     return _scripted_run(request.param)
@@ -177,7 +177,7 @@ def test_touch_fires_when_the_fingers_close_on_the_cube(scripted):
     assert fingers.max() > 0.04 and fingers[:, -1].max() < 0.005
 
 
-@_scripted_group("blind_pick")
+@_shares_scripted_run("blind_pick")
 def test_target_stream_does_not_see_the_cube_in_blind_pick():
     """Two decoy episodes with the cube in two different places and identical actions: every
     target observation is the same, at reset exactly, at every step up to float32 round-off
