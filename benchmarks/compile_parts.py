@@ -2,7 +2,7 @@
 
     python -m benchmarks.compile_parts --env=blind_cube --method=scaffolder --size=large \
         [--train_ratio=16] [--num_envs=256] [--seeds=1] [--parts=env_step,act,update,chunk] \
-        [--configs=...] [--agent.rssm.hoist_weight_grads=False ...]
+        [--configs=...] [--lower_only] [--agent.rssm.hoist_weight_grads=False ...]
 
 ``experiments.run`` compiles three programs before its first chunk (``loop.compile_run``:
 prefill, chunk and evaluation, in parallel threads; a new run's initialiser too). Each holds
@@ -18,7 +18,8 @@ them, so each time is that piece's own:
   (``loop.run_lowerings``, which ``compile_run`` compiles; ``init`` only for a new run).
 
 Per part: ``lower_s`` (tracing and lowering to StableHLO, Python-bound), ``compile_s`` (XLA,
-with GPU autotuning where it applies) and ``hlo_instructions`` (of the optimised module: a
+with GPU autotuning where it applies; None with ``--lower_only``, which times the lowerings
+alone, e.g. of a run whose compiles a warm cache serves) and ``hlo_instructions`` (of the optimised module: a
 size that shows what grows the compile). ``XLA_FLAGS`` is recorded, so runs with different
 autotuning or Triton settings can be compared. One JSON record per part goes to
 ``<out>/<date>-<card>.jsonl``; a markdown table is printed at the end.
@@ -56,6 +57,8 @@ def parse(argv):
     parser.add_argument("--parts", default=",".join(PARTS),
                         help=f"comma list of {', '.join(PARTS)}")
     parser.add_argument("--configs", default="")
+    parser.add_argument("--lower_only", action="store_true",
+                        help="lower each part, compile none (compile_s, hlo_instructions: None)")
     parser.add_argument("--out", default="benchmarks/results")
     args, extra = common.parse_with_dotted(parser, argv)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
@@ -74,11 +77,13 @@ def hlo_instructions(compiled) -> int | None:
     return len(_INSTRUCTION.findall(text)) if text else None
 
 
-def time_part(lower) -> dict:
+def time_part(lower, compile_too: bool = True) -> dict:
     """Lower (``lower()`` returns a ``jax.stages.Lowered``), then compile, each timed."""
     start = time.perf_counter()
     lowered = lower()
     lowered_at = time.perf_counter()
+    if not compile_too:
+        return {"lower_s": lowered_at - start, "compile_s": None, "hlo_instructions": None}
     compiled = lowered.compile()
     compiled_at = time.perf_counter()
     return {"lower_s": lowered_at - start, "compile_s": compiled_at - lowered_at,
@@ -122,7 +127,7 @@ def main(argv=None) -> int:
     lowerings = part_lowerings(setup)
     records = []
     for part in parts:
-        result = time_part(lowerings[part])
+        result = time_part(lowerings[part], compile_too=not args.lower_only)
         record = {
             "date": common.utc_date(), "card": common.card_name(),
             "bench": "compile_parts", "env": args.env, "method": args.method,
@@ -133,8 +138,9 @@ def main(argv=None) -> int:
             "git_sha": common.git_sha()}
         common.append_record(record, common.results_path(args.out))
         records.append(record)
-        print(f"[compile_parts] {part}: lowered {result['lower_s']:.1f} s, compiled "
-              f"{result['compile_s']:.1f} s, {result['hlo_instructions']} HLO instructions",
+        compiled = ("" if args.lower_only else f", compiled {result['compile_s']:.1f} s, "
+                    f"{result['hlo_instructions']} HLO instructions")
+        print(f"[compile_parts] {part}: lowered {result['lower_s']:.1f} s{compiled}",
               file=sys.stderr, flush=True)
     print(common.markdown_table(records, COLUMNS))
     return 0

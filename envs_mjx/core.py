@@ -331,6 +331,21 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
 
 
+def traced_once(env: Env, method: str):
+    """``jax.jit(env.<method>)``, one per env object and method.
+
+    Inside another program a jitted function is traced once per argument shapes and then
+    replayed, so every program and wrapper stack that calls this instead of the method itself
+    shares one trace of it: the chunk, the prefill and the evaluation of a run all step the same
+    task, and tracing the hand's step is seconds of Python each time (compiled, the inner jit is
+    inlined: the program is the same). Kept in the env's own ``__dict__``, not looked up through
+    a wrapper's delegation, so a wrapper never picks up the env it wraps."""
+    jitted = vars(env).setdefault("_traced_once", {})
+    if method not in jitted:
+        jitted[method] = jax.jit(getattr(env, method))
+    return jitted[method]
+
+
 class EpisodeWrapper(Wrapper):
     """Truncates at ``episode_length`` steps and accumulates episode statistics.
 
@@ -351,7 +366,7 @@ class EpisodeWrapper(Wrapper):
     episode_length = property(lambda self: self._length)
 
     def _reset(self, key):
-        state = self.env.reset(key)
+        state = traced_once(self.env, "reset")(key)
         empty = _empty_episode(state.metrics)
         info = {**state.info, "step": jnp.zeros((), jnp.int32), "episode": empty,
                 "last_episode": empty, "episode_done": jnp.zeros((), bool),
@@ -360,7 +375,7 @@ class EpisodeWrapper(Wrapper):
         return state.replace(info=info)
 
     def _step(self, state, action):
-        nxt = self.env.step(state, action)
+        nxt = traced_once(self.env, "step")(state, action)
         sim_state = {k: nxt.info[k] for k in ("sim_state",) if k in nxt.info}
         finite = _all_finite((nxt.obs, nxt.reward, sim_state))
         unstable = ~finite

@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import pytest
 
 from benchmarks import compile_parts
@@ -52,6 +53,22 @@ def test_each_part_gets_one_record_with_its_own_times(tmp_path, capsys):
         assert isinstance(record["xla_flags"], str) and record["card"] == "cpu"
         assert record["num_envs"] == 2   # the debug block's env count
     assert "| blind_nav | dreamerv3 | debug | act |" in capsys.readouterr().out
+
+
+def test_lower_only_lowers_each_part_and_compiles_none(tmp_path, monkeypatch):
+    def no_compile(self, *args, **kwargs):
+        raise AssertionError("--lower_only compiled a part")
+
+    monkeypatch.setattr(jax.stages.Lowered, "compile", no_compile)
+    argv = ["--env=blind_nav", "--method=dreamerv3", "--configs=debug", "--parts=act,prefill",
+            "--lower_only", f"--out={tmp_path}"]
+    assert compile_parts.main(argv) == 0
+    (path,) = tmp_path.glob("*.jsonl")
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    assert [r["part"] for r in records] == ["act", "prefill"]
+    for record in records:
+        assert record["lower_s"] > 0
+        assert record["compile_s"] is None and record["hlo_instructions"] is None
 
 
 def test_an_unknown_part_is_refused_naming_the_valid_ones(capsys):

@@ -211,14 +211,38 @@ class TraceCountingEnv(CountingEnv):
         return super()._step(state, action)
 
 
-@pytest.mark.parametrize("cached_reset, resets", [(False, 1), (True, 0)])
-def test_a_wrapped_step_traces_the_task_step_and_reset_once(cached_reset, resets):
+@pytest.mark.parametrize("cached_reset", [False, True])
+def test_a_wrapped_step_traces_the_task_step_and_reset_once(cached_reset):
     task = TraceCountingEnv()
     env = wrap_for_training(task, num_envs=2, cached_reset=cached_reset)
     state = jax.eval_shape(env.reset, KEY)
-    task.traces.update(reset=0, step=0)
+    assert task.traces == {"reset": 1, "step": 0}
+    # the step's auto-reset replays the reset traced above (at one env, as the step does)
     jax.jit(env.step).lower(state, jnp.zeros((2, 1)))
-    assert task.traces == {"reset": resets, "step": 1}
+    assert task.traces == {"reset": 1, "step": 1}
+
+
+def test_every_batch_and_program_of_one_task_shares_one_trace_of_its_step():
+    """A run steps its task in the chunk, the prefill (same batch) and the evaluation (its own
+    batch size): the task's Python reset and step run once for all of them. Another task object
+    is traced on its own, never served a trace of the task it resembles."""
+    task = TraceCountingEnv()
+    train, evaluation = wrap_for_training(task, num_envs=4), wrap_for_training(task, num_envs=2)
+
+    def steps(env, num_envs):
+        def program(key):
+            state = env.reset(key)
+            return jax.lax.scan(lambda s, a: (env.step(s, a), s.reward), state,
+                                jnp.zeros((3, num_envs, 1)))
+        return program
+
+    for env, num_envs in ((train, 4), (train, 4), (evaluation, 2)):  # chunk, prefill, evaluation
+        jax.jit(steps(env, num_envs)).lower(KEY)
+    assert task.traces == {"reset": 1, "step": 1}
+    np.testing.assert_array_equal(jax.jit(steps(evaluation, 2))(KEY)[1][:, 0], [0.0, 1.0, 2.0])
+    other = TraceCountingEnv()
+    jax.jit(steps(wrap_for_training(other, num_envs=4), 4)).lower(KEY)
+    assert other.traces == {"reset": 1, "step": 1}
 
 
 def test_wrong_action_shape_is_rejected_at_trace_time_naming_both_shapes():
