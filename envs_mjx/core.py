@@ -339,7 +339,9 @@ def traced_once(env: Env, method: str):
     shares one trace of it: the chunk, the prefill and the evaluation of a run all step the same
     task, and tracing the hand's step is seconds of Python each time (compiled, the inner jit is
     inlined: the program is the same). Kept in the env's own ``__dict__``, not looked up through
-    a wrapper's delegation, so a wrapper never picks up the env it wraps."""
+    a wrapper's delegation, so a wrapper never picks up the env it wraps. Hence a task's reset
+    and step may read only their arguments and what the task was built with: an attribute
+    changed after the first trace would not reach programs traced later."""
     jitted = vars(env).setdefault("_traced_once", {})
     if method not in jitted:
         jitted[method] = jax.jit(getattr(env, method))
