@@ -15,7 +15,13 @@ them, so each time is that piece's own:
 - ``act``: one acting step of one seed's agent for those envs;
 - ``update``: one ``Agent.update`` of one seed on a replay batch of the run's shape;
 - ``prefill``, ``chunk``, ``evaluate``, ``init``: the run's own programs
-  (``loop.run_lowerings``, which ``compile_run`` compiles; ``init`` only for a new run).
+  (``loop.run_lowerings``, which ``compile_run`` compiles; ``init`` only for a new run);
+- ``phase``: a new run's whole compile phase as ``loop.compile_run`` has it, the four programs
+  lowered one after another and compiled in threads beside that: ``lower_s`` is the lowerings'
+  sum, ``wall_s`` the time from the first lowering to the last compile's end, ``seconds`` each
+  lowering and compile, and ``compile_cache_requests``/``compile_cache_hits`` what the
+  persistent compilation cache (``JAX_COMPILATION_CACHE_DIR``) answered: run twice on one
+  cache directory, the second is the warm time to the first chunk less running it.
 
 Per part: ``lower_s`` (tracing and lowering to StableHLO, Python-bound), ``compile_s`` (XLA,
 with GPU autotuning where it applies; None with ``--lower_only``, which times the lowerings
@@ -38,8 +44,8 @@ import jax.numpy as jnp
 
 from benchmarks import common
 
-PARTS = ("env_step", "act", "update", "prefill", "chunk", "evaluate", "init")
-COLUMNS = ["env", "method", "size", "part", "lower_s", "compile_s", "hlo_instructions"]
+PARTS = ("env_step", "act", "update", "prefill", "chunk", "evaluate", "init", "phase")
+COLUMNS = ["env", "method", "size", "part", "lower_s", "compile_s", "hlo_instructions", "wall_s"]
 # an instruction line of HLO text: "  name = type op(...)", the ROOT line included
 _INSTRUCTION = re.compile(r"^\s*(ROOT\s+)?[%\w.\-]+\s+=\s", re.MULTILINE)
 
@@ -65,6 +71,9 @@ def parse(argv):
     unknown = [p for p in parts if p not in PARTS]
     if unknown or not parts:
         parser.error(f"--parts: unknown {unknown or 'empty list'}; valid: {', '.join(PARTS)}")
+    if "phase" in parts and (args.lower_only or len(parts) > 1):
+        # parts lowered earlier in the process would lend the phase their traces
+        parser.error("--parts=phase runs alone and compiles: no other part, no --lower_only")
     return args, parts, extra
 
 
@@ -88,6 +97,18 @@ def time_part(lower, compile_too: bool = True) -> dict:
     compiled_at = time.perf_counter()
     return {"lower_s": lowered_at - start, "compile_s": compiled_at - lowered_at,
             "hlo_instructions": hlo_instructions(compiled)}
+
+
+def time_compile_phase(setup) -> dict:
+    """The ``phase`` part (see the module docstring)."""
+    from scaffolder_jax import loop
+
+    with common.compile_cache_counts() as counts:
+        compiled = loop.compile_run(setup, loop.abstract_run_state(setup), fresh=True)
+        seconds = compiled.seconds   # waits for every compile
+    lower_s = sum(v for k, v in seconds.items() if k.startswith("lower_"))
+    return {"lower_s": lower_s, "compile_s": None, "hlo_instructions": None,
+            "wall_s": seconds["wall"], "seconds": seconds, **counts}
 
 
 def part_lowerings(setup) -> dict:
@@ -127,7 +148,8 @@ def main(argv=None) -> int:
     lowerings = part_lowerings(setup)
     records = []
     for part in parts:
-        result = time_part(lowerings[part], compile_too=not args.lower_only)
+        result = (time_compile_phase(setup) if part == "phase"
+                  else time_part(lowerings[part], compile_too=not args.lower_only))
         record = {
             "date": common.utc_date(), "card": common.card_name(),
             "bench": "compile_parts", "env": args.env, "method": args.method,
@@ -138,8 +160,14 @@ def main(argv=None) -> int:
             "git_sha": common.git_sha()}
         common.append_record(record, common.results_path(args.out))
         records.append(record)
-        compiled = ("" if args.lower_only else f", compiled {result['compile_s']:.1f} s, "
-                    f"{result['hlo_instructions']} HLO instructions")
+        if part == "phase":
+            compiled = (f", whole phase {result['wall_s']:.1f} s, cache hits "
+                        f"{result['compile_cache_hits']} of {result['compile_cache_requests']}")
+        elif args.lower_only:
+            compiled = ""
+        else:
+            compiled = (f", compiled {result['compile_s']:.1f} s, "
+                        f"{result['hlo_instructions']} HLO instructions")
         print(f"[compile_parts] {part}: lowered {result['lower_s']:.1f} s{compiled}",
               file=sys.stderr, flush=True)
     print(common.markdown_table(records, COLUMNS))

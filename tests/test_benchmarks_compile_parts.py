@@ -71,6 +71,31 @@ def test_lower_only_lowers_each_part_and_compiles_none(tmp_path, monkeypatch):
         assert record["compile_s"] is None and record["hlo_instructions"] is None
 
 
+def test_the_compile_phase_is_timed_whole_with_the_cache_counts(tmp_path, capsys):
+    argv = ["--env=blind_nav", "--method=dreamerv3", "--configs=debug", "--parts=phase",
+            f"--out={tmp_path}"]
+    assert compile_parts.main(argv) == 0
+    (record,) = [json.loads(line) for line in next(tmp_path.glob("*.jsonl")).read_text()
+                 .splitlines()]
+    programs = ("chunk", "init", "evaluate", "prefill")
+    assert set(record["seconds"]) == {*programs, *(f"lower_{p}" for p in programs), "wall"}
+    assert record["lower_s"] == pytest.approx(sum(record["seconds"][f"lower_{p}"]
+                                                  for p in programs))
+    # the compiles overlap the lowerings after the chunk's, so the phase is shorter than the sum
+    assert record["lower_s"] < record["wall_s"] <= sum(record["seconds"].values()) - record[
+        "wall_s"]
+    assert record["compile_cache_requests"] >= 4
+    assert 0 <= record["compile_cache_hits"] <= record["compile_cache_requests"]
+    assert "| phase |" in capsys.readouterr().out
+
+
+def test_phase_runs_alone(capsys):
+    for argv in (["--parts=phase,chunk"], ["--parts=phase", "--lower_only"]):
+        with pytest.raises(SystemExit):
+            compile_parts.main(["--env=blind_nav", *argv])
+        assert "--parts=phase runs alone" in capsys.readouterr().err
+
+
 def test_an_unknown_part_is_refused_naming_the_valid_ones(capsys):
     with pytest.raises(SystemExit) as exit_info:
         compile_parts.main(["--env=blind_nav", "--parts=update,backward"])
