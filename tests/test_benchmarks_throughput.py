@@ -39,8 +39,10 @@ def test_throughput_writes_complete_records_and_counts_cache_hits(tmp_path, caps
     # own thread from the end of its lowering, so the wall time covers, for every program, the
     # lowerings up to its own plus its compile; it is part of the time to the first step.
     parts = record["compile_parts_s"]
-    names = ("chunk", "prefill", "evaluate", "init")
+    names = ("chunk", "init", "evaluate", "prefill")   # loop.run_lowerings' order
     assert set(parts) == {"wall", *names, *(f"lower_{name}" for name in names)}
+    # the record keeps the lowerings in the order they ended
+    assert [k.removeprefix("lower_") for k in parts if k.startswith("lower_")] == list(names)
     for index, name in enumerate(names):
         lowered_by = sum(parts[f"lower_{earlier}"] for earlier in names[:index + 1])
         assert parts["wall"] >= lowered_by + parts[name], name
