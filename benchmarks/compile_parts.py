@@ -25,8 +25,8 @@ them, so each time is that piece's own:
 
 Per part: ``lower_s`` (tracing and lowering to StableHLO, Python-bound), ``compile_s`` (XLA,
 with GPU autotuning where it applies; None with ``--lower_only``, which times the lowerings
-alone, e.g. of a run whose compiles a warm cache serves) and ``hlo_instructions`` (of the optimised module: a
-size that shows what grows the compile). ``XLA_FLAGS`` is recorded, so runs with different
+alone, e.g. of a run whose compiles a warm cache serves) and ``hlo_instructions`` (of the
+optimised module: a size that shows what grows the compile). ``XLA_FLAGS`` is recorded, so runs with different
 autotuning or Triton settings can be compared. One JSON record per part goes to
 ``<out>/<date>-<card>.jsonl``; a markdown table is printed at the end.
 """

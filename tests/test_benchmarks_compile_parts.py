@@ -82,8 +82,8 @@ def test_the_compile_phase_is_timed_whole_with_the_cache_counts(tmp_path, capsys
     assert record["lower_s"] == pytest.approx(sum(record["seconds"][f"lower_{p}"]
                                                   for p in programs))
     # the compiles overlap the lowerings after the chunk's, so the phase is shorter than the sum
-    assert record["lower_s"] < record["wall_s"] <= sum(record["seconds"].values()) - record[
-        "wall_s"]
+    every_lowering_and_compile = sum(v for k, v in record["seconds"].items() if k != "wall")
+    assert record["lower_s"] < record["wall_s"] <= every_lowering_and_compile
     assert record["compile_cache_requests"] >= 4
     assert 0 <= record["compile_cache_hits"] <= record["compile_cache_requests"]
     assert "| phase |" in capsys.readouterr().out
