@@ -55,7 +55,10 @@ def timed(fn, *args, iters: int):
     return statistics.median(times), out
 
 
-def measure(env_name, method, size, seeds, precision, iters):
+def compiled_update(env_name, method, size, seeds, precision):
+    """The jitted, vmapped ``Agent.update`` of one configuration, compiled for random replay
+    data of the env's spec. Returns (env, config, agent, update, (states, batch, keys,
+    env_steps), compile_s): ``update(*args)`` runs one update of every seed."""
     env = registry.make(env_name)
     config = make_agent_config(method, size, task=env_name if env_name in TASK_SETTINGS else None)
     config = apply_overrides(config, {"precision": precision})
@@ -70,6 +73,13 @@ def measure(env_name, method, size, seeds, precision, iters):
     start = time.perf_counter()
     update = update.lower(states, batch, keys, env_steps).compile()
     compile_s = time.perf_counter() - start
+    return env, config, agent, update, (states, batch, keys, env_steps), compile_s
+
+
+def measure(env_name, method, size, seeds, precision, iters):
+    env, config, agent, update, (states, batch, keys, env_steps), compile_s = compiled_update(
+        env_name, method, size, seeds, precision)
+    rng = np.random.default_rng(1)
 
     def run(states):
         return update(states, batch, keys, env_steps)[0]

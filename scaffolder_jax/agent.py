@@ -20,6 +20,10 @@ number of kernels, and so does GPU launch overhead):
   (``dists.uniform_noise``); samplers take that noise instead of PRNG keys;
 - each optimiser works on its parameter group flattened into one vector (``ravel_pytree``), so
   clip + Adam is a handful of kernels instead of a dozen per leaf; optimiser states are flat.
+
+The update's pieces run under named scopes (``UPDATE_PHASES``), which XLA keeps in every op's
+metadata, so a profile can say which piece each kernel's time belongs to
+(benchmarks/update_profile.py). Scopes change no op.
 """
 
 from __future__ import annotations
@@ -42,6 +46,20 @@ from scaffolder_jax.world_model import WorldModel, compute_dtype, select_keys
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient
+
+# The named scopes of one update, outermost first where they nest: the world-model step
+# (encode, observe, the heads' losses, their optimiser steps), each actor step (imagine, then
+# the critic's values and the actor loss), each critic step, and the final commit.
+UPDATE_PHASES = ("world_models", "encode", "observe", "wm_losses", "full_wm_losses",
+                 "actor", "full_actor", "imagine", "actor_loss", "critic", "full_critic",
+                 "optimizer", "commit")
+
+
+def phase(name: str):
+    """The named scope of one piece of the update (``UPDATE_PHASES``)."""
+    if name not in UPDATE_PHASES:
+        raise ValueError(f"unknown update phase {name!r}; valid: {', '.join(UPDATE_PHASES)}")
+    return jax.named_scope(name)
 
 
 @struct.dataclass
@@ -243,27 +261,35 @@ class Agent:
     def model_loss(self, model_params: dict, data: dict, priv_keep, noises):
         """Every world-model loss of spec §3.1 (both WMs, jointly scanned) → (total, aux)."""
         wm_params = model_params["wm"]
-        embeds = [self.wm.encode(wm_params, data["obs"], priv_keep)]
+        with phase("encode"):
+            embeds = [self.wm.encode(wm_params, data["obs"], priv_keep)]
+            if self.dual:
+                embeds.append(self.full_wm.encode(model_params["full_wm"], data["obs"]))
         cells = [self.wm.cell(wm_params)]
         if self.dual:
-            embeds.append(self.full_wm.encode(model_params["full_wm"], data["obs"]))
             cells.append(self.full_wm.cell(model_params["full_wm"]))
-        outs = rssm_lib.observe(cells, embeds, data["prev_action"], data["is_first"],
-                                noises[:len(cells)], unroll=self.config.rssm.unroll,
-                                hoist_weight_grads=self.config.rssm.hoist_weight_grads)
+        with phase("observe"):
+            outs = rssm_lib.observe(cells, embeds, data["prev_action"], data["is_first"],
+                                    noises[:len(cells)], unroll=self.config.rssm.unroll,
+                                    hoist_weight_grads=self.config.rssm.hoist_weight_grads)
         post, prior_logit = outs[0]
-        losses = self.wm.losses(wm_params, data, post, prior_logit, priv_keep)
-        total, metrics = _weighted_total(losses, self.wm.loss_scales(), "loss/")
+        with phase("wm_losses"):
+            losses = self.wm.losses(wm_params, data, post, prior_logit, priv_keep)
+            total, metrics = _weighted_total(losses, self.wm.loss_scales(), "loss/")
         aux = {"post": post}
         if self.dual:
             full_params = model_params["full_wm"]
             full_post, full_prior_logit = outs[1]
-            full_losses = self.full_wm.losses(full_params, data, full_post, full_prior_logit)
-            full_scales = self.full_wm.loss_scales()
-            if self.method.pred_embed:
-                full_losses["embed"] = self.full_wm.embed_loss(full_params, full_post, embeds[0])
-                full_scales["embed"] = self.config.loss_scales.embed
-            full_total, full_metrics = _weighted_total(full_losses, full_scales, "loss/full_")
+            with phase("full_wm_losses"):
+                full_losses = self.full_wm.losses(full_params, data, full_post,
+                                                  full_prior_logit)
+                full_scales = self.full_wm.loss_scales()
+                if self.method.pred_embed:
+                    full_losses["embed"] = self.full_wm.embed_loss(full_params, full_post,
+                                                                   embeds[0])
+                    full_scales["embed"] = self.config.loss_scales.embed
+                full_total, full_metrics = _weighted_total(full_losses, full_scales,
+                                                           "loss/full_")
             total = total + full_total
             metrics.update(full_metrics)
             aux["full_post"] = full_post
@@ -286,15 +312,17 @@ class Agent:
 
         # 1-2. World-model step; its (pre-update) posteriors are the imagination starts.
         model_params = {k: ts.params[k] for k in ("wm", "full_wm") if k in ts.params}
-        (_, (aux, wm_metrics)), grads = jax.value_and_grad(self.model_loss, has_aux=True)(
-            model_params, data, priv_keep, [noise["post"], noise["full_post"]])
-        metrics.update(wm_metrics)
         params, opt = dict(ts.params), dict(ts.opt)
-        for name in [n for n in ("model", "full_model") if n in ts.opt]:
-            group = self._opt_groups(ts.params)[name]
-            sub_grads = {k: grads[k] for k in group}
-            new, opt[name], grads_norms[name] = self._apply(name, group, sub_grads, ts.opt[name])
-            params.update(new)
+        with phase("world_models"):
+            (_, (aux, wm_metrics)), grads = jax.value_and_grad(self.model_loss, has_aux=True)(
+                model_params, data, priv_keep, [noise["post"], noise["full_post"]])
+            for name in [n for n in ("model", "full_model") if n in ts.opt]:
+                group = self._opt_groups(ts.params)[name]
+                sub_grads = {k: grads[k] for k in group}
+                new, opt[name], grads_norms[name] = self._apply(name, group, sub_grads,
+                                                                ts.opt[name])
+                params.update(new)
+        metrics.update(wm_metrics)
         starts = _flatten_starts(aux)
         terminal = data["is_terminal"].reshape(-1)
 
@@ -335,18 +363,20 @@ class Agent:
     def _apply(self, name: str, params, grads, opt_state):
         """One optimiser step on the flattened params: a handful of kernels instead of a dozen
         per leaf (compile time on CPU, launch overhead on GPU). Optimiser states are flat."""
-        flat, unravel = ravel_pytree(params)
-        flat_grads, _ = ravel_pytree(grads)
-        updates, opt_state = self._optimizer(name).update(flat_grads, opt_state, flat)
-        return unravel(flat + updates), opt_state, optax.tree.norm(flat_grads)
+        with phase("optimizer"):
+            flat, unravel = ravel_pytree(params)
+            flat_grads, _ = ravel_pytree(grads)
+            updates, opt_state = self._optimizer(name).update(flat_grads, opt_state, flat)
+            return unravel(flat + updates), opt_state, optax.tree.norm(flat_grads)
 
     def _actor_step(self, name: str, loss_fn, params, opt, metrics, grads_norms):
         """One actor optimiser step (mutates params/opt/metrics); returns ((traj, returns),
         new retnorm stats)."""
-        (loss, (traj, returns, retnorm, mets)), grads = jax.value_and_grad(
-            loss_fn, has_aux=True)(params[name])
-        params[name], opt[name], grads_norms[name] = self._apply(name, params[name], grads,
-                                                                 opt[name])
+        with phase(name):
+            (loss, (traj, returns, retnorm, mets)), grads = jax.value_and_grad(
+                loss_fn, has_aux=True)(params[name])
+            params[name], opt[name], grads_norms[name] = self._apply(name, params[name], grads,
+                                                                     opt[name])
         metrics[f"loss/{name}"] = loss
         metrics.update({k if k.startswith("loss/") else f"{name}/{k}": v
                         for k, v in mets.items()})
@@ -355,43 +385,48 @@ class Agent:
     def _critic_step(self, name, traj, returns, params, slow, opt, metrics, grads_norms,
                      updates):
         critic = self.critic if name == "critic" else self.full_critic
-        (loss, mets), grads = jax.value_and_grad(critic_loss, argnums=2, has_aux=True)(
-            critic, self.config, params[name], slow[name], traj, returns)
-        params[name], opt[name], grads_norms[name] = self._apply(name, params[name], grads,
-                                                                 opt[name])
-        c = self.config.critic
-        slow[name] = slow_update(slow[name], params[name], updates, c.slow_fraction,
-                                 c.slow_update_every)
+        with phase(name):
+            (loss, mets), grads = jax.value_and_grad(critic_loss, argnums=2, has_aux=True)(
+                critic, self.config, params[name], slow[name], traj, returns)
+            params[name], opt[name], grads_norms[name] = self._apply(name, params[name],
+                                                                     grads, opt[name])
+            c = self.config.critic
+            slow[name] = slow_update(slow[name], params[name], updates, c.slow_fraction,
+                                     c.slow_update_every)
         metrics[f"loss/{name}"] = loss
         metrics.update(_prefixed(mets, f"{name}/"))
 
     def _full_actor_loss(self, actor_params, params, starts, terminal, retnorm, noise):
         """π⁺: standard imagination in the scaffolded WM with R⁺, C⁺, v⁺ (spec §4.3)."""
         cfg = self.config
-        traj, dist, rewards = imagine(self.full_wm, params["full_wm"], self.full_actor,
-                                      actor_params, starts["full_post"], terminal,
-                                      cfg.imag_horizon, noise, "full_", cfg.discount)
-        values = self.full_critic.mean(params["full_critic"], traj)
-        loss, (returns, retnorm, mets) = actor_loss(self.full_actor, cfg, traj, dist, rewards,
-                                                    values, retnorm)
+        with phase("imagine"):
+            traj, dist, rewards = imagine(self.full_wm, params["full_wm"], self.full_actor,
+                                          actor_params, starts["full_post"], terminal,
+                                          cfg.imag_horizon, noise, "full_", cfg.discount)
+        with phase("actor_loss"):
+            values = self.full_critic.mean(params["full_critic"], traj)
+            loss, (returns, retnorm, mets) = actor_loss(self.full_actor, cfg, traj, dist,
+                                                        rewards, values, retnorm)
         return loss, (traj, returns, retnorm, mets)
 
     def _actor_loss(self, actor_params, params, starts, terminal, retnorm, noise):
         """π⁻: NLI (scaffolded dynamics, R⁺, C⁺, v(s⁻, s⁺)) or plain imagination in the target
         WM; plus the BC term for dreamerv3_bc."""
         cfg, method = self.config, self.method
-        if self.dual and method.train_policy_in_full_wm:
-            traj, dist, rewards = imagine_nested(
-                self.wm, params["wm"], self.full_wm, params["full_wm"], self.actor, actor_params,
-                starts["post"], starts["full_post"], terminal, cfg.imag_horizon, noise,
-                cfg.discount)
-        else:
-            traj, dist, rewards = imagine(self.wm, params["wm"], self.actor, actor_params,
-                                          starts["post"], terminal, cfg.imag_horizon, noise,
-                                          "", cfg.discount)
-        values = self.critic.mean(params["critic"], traj)
-        loss, (returns, retnorm, mets) = actor_loss(self.actor, cfg, traj, dist, rewards, values,
-                                                    retnorm)
+        with phase("imagine"):
+            if self.dual and method.train_policy_in_full_wm:
+                traj, dist, rewards = imagine_nested(
+                    self.wm, params["wm"], self.full_wm, params["full_wm"], self.actor,
+                    actor_params, starts["post"], starts["full_post"], terminal,
+                    cfg.imag_horizon, noise, cfg.discount)
+            else:
+                traj, dist, rewards = imagine(self.wm, params["wm"], self.actor, actor_params,
+                                              starts["post"], terminal, cfg.imag_horizon,
+                                              noise, "", cfg.discount)
+        with phase("actor_loss"):
+            values = self.critic.mean(params["critic"], traj)
+            loss, (returns, retnorm, mets) = actor_loss(self.actor, cfg, traj, dist, rewards,
+                                                        values, retnorm)
         if method.bc_weight:
             teacher_input = state_input(named_state(starts["full_post"], "full_"), FULL_STATE)
             teacher = self.full_actor.mode(self.full_actor.dist(params["full_actor"],
@@ -404,18 +439,23 @@ class Agent:
 
     def _commit(self, ts: TrainState, params, slow, opt, retnorm, metrics, grads_norms):
         """Apply the update only if every loss and gradient is finite."""
-        losses = {k: v for k, v in metrics.items() if k.startswith("loss/")}
-        finite = _all_finite((losses, grads_norms))
-        metrics.update({f"grad_norm/{k}": v for k, v in grads_norms.items()})
-        metrics["nonfinite"] = 1.0 - finite.astype(f32)
-        candidate = (params, slow, opt, retnorm)
-        old = (ts.params, ts.slow, ts.opt, ts.retnorm)
-        flat_new, unravel = ravel_pytree(candidate)
-        flat_old, _ = ravel_pytree(old)
-        params, slow, opt, retnorm = unravel(jnp.where(finite, flat_new, flat_old))
-        new_ts = TrainState(params=params, slow=slow, opt=opt, retnorm=retnorm,
-                            updates=ts.updates + finite.astype(jnp.int32),
-                            skipped=ts.skipped + (~finite).astype(jnp.int32))
+        with phase("commit"):
+            losses = {k: v for k, v in metrics.items() if k.startswith("loss/")}
+            # The barrier makes the check one small kernel whose flag the selects read. Without
+            # it XLA copies the check, with the last scalar ops of every loss it reads, into
+            # each fusion that selects a parameter leaf: a third of the debug update's
+            # instructions (34,122 of them, 22,280 with the barrier).
+            finite = jax.lax.optimization_barrier(_all_finite((losses, grads_norms)))
+            metrics.update({f"grad_norm/{k}": v for k, v in grads_norms.items()})
+            metrics["nonfinite"] = 1.0 - finite.astype(f32)
+            candidate = (params, slow, opt, retnorm)
+            old = (ts.params, ts.slow, ts.opt, ts.retnorm)
+            flat_new, unravel = ravel_pytree(candidate)
+            flat_old, _ = ravel_pytree(old)
+            params, slow, opt, retnorm = unravel(jnp.where(finite, flat_new, flat_old))
+            new_ts = TrainState(params=params, slow=slow, opt=opt, retnorm=retnorm,
+                                updates=ts.updates + finite.astype(jnp.int32),
+                                skipped=ts.skipped + (~finite).astype(jnp.int32))
         metrics = {k: jnp.asarray(v, f32) for k, v in metrics.items()}
         return new_ts, metrics
 

@@ -1,0 +1,261 @@
+"""Where one update's device time goes: a profiler trace of a few ``Agent.update`` calls, each
+kernel's time summed by the piece of the update it belongs to.
+
+    python -m benchmarks.update_profile --out DIR [--env=blind_cube] [--method=scaffolder] \
+        [--size=large] [--seeds=1] [--iters=5] [--precision=bfloat16] [--top=25]
+
+``throughput.py`` says how fast an update is and ``update_flops.py`` how much matmul work it
+holds; neither says where the rest of the time goes. This script compiles the update as
+``agent_update.py`` does (random replay data of the env's spec), runs it twice, then traces
+``--iters`` updates with ``jax.profiler`` and reads the trace back (``jax.profiler.ProfileData``,
+no TensorBoard needed). Each device kernel (on CPU: each XLA thunk) is matched to the HLO
+instruction it ran, and through that instruction's ``op_name`` metadata to the update's named
+scopes (``agent.UPDATE_PHASES``: world_models/observe, actor/imagine, critic, ...), forward or
+backward (a ``transpose`` in the name stack is a backward pass).
+
+Per configuration, one JSON record: ``wall_ms`` (one update, host clock), ``device_ms`` (kernel
+time per update, summed), ``busy_ms`` (the union of kernel intervals: time the device was doing
+anything), ``kernels`` per update, ``matmul_ms`` (kernels of gemm/convolution instructions),
+``phases`` (per scope path and direction: ms, kernels, matmul ms) and ``top`` (the ``--top``
+instructions by time, with op, op_name and kind). A markdown table of the phases is printed.
+``busy_ms`` well under ``wall_ms`` means the device waits (launches, host); ``matmul_ms`` well
+under ``device_ms`` means elementwise and reduction kernels, not matmuls, decide the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import re
+import tempfile
+import time
+
+import jax
+
+from benchmarks import common
+from benchmarks.agent_update import compiled_update
+from scaffolder_jax.agent import UPDATE_PHASES
+
+COLUMNS = ["phase", "direction", "ms", "share", "kernels", "matmul_ms"]
+# "  %name = type opcode(...), ..., metadata={op_name="..." ...}": one instruction of HLO text
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s+=\s+.*?\s([a-z][\w\-]*)\(")
+_OP_NAME = re.compile(r'op_name="([^"]*)"')
+_CUSTOM_TARGET = re.compile(r'custom_call_target="([^"]*)"')
+_MATMUL_TARGET = re.compile(r"gemm|matmul|cublas|cudnn\$conv|triton_gemm", re.IGNORECASE)
+# "%fused_computation.3 (param_0: f32[8]) -> f32[8] {" or "ENTRY %main.5 (...) -> ... {"
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s+\(.*\{\s*$")
+_CALLS = re.compile(r"calls=%?([\w.\-]+)")
+_HLO_OP_STAT = re.compile(r"hlo_op=([^,#\s]+)")
+_WRAPPER = re.compile(r"^[\w.\-]+\((.*)\)$")   # "vmap(jvp(observe))" -> "jvp(observe)"
+
+
+def scope_path(op_name: str, phases=UPDATE_PHASES) -> tuple[str, str]:
+    """(the update scopes in ``op_name``, outermost first, joined by "/"; "forward" or
+    "backward"). "jit(update)/vmap(transpose(jvp(actor)))/imagine/while/body/dot_general" ->
+    ("actor/imagine", "backward"). Scopes not in ``phases`` (flax modules, primitives) drop out;
+    an op in no scope is "other"."""
+    found, backward = [], "transpose(" in op_name
+    for part in op_name.split("/"):
+        while (match := _WRAPPER.match(part)) is not None:
+            part = match.group(1)
+        if part in phases and part not in found:  # a transpose repeats the stack
+            found.append(part)
+    return "/".join(found) or "other", "backward" if backward else "forward"
+
+
+def hlo_instructions(hlo_text: str) -> dict:
+    """{instruction name: {"opcode", "op_name", "matmul"}} of every instruction in optimised
+    HLO text. An instruction is a matmul if it is a dot or convolution, a custom call to a
+    gemm/matmul/convolution library (cuBLAS), or a fusion whose fused computation holds one
+    (Triton gemms; XNNPACK's on CPU)."""
+    table, calls, computation_has_matmul, computation = {}, {}, {}, None
+    for line in hlo_text.splitlines():
+        if (head := _COMPUTATION.match(line)) is not None:
+            computation = head.group(1)
+            continue
+        match = _INSTRUCTION.match(line)
+        if match is None:
+            continue
+        name, opcode = match.groups()
+        op_name = _OP_NAME.search(line)
+        target = _CUSTOM_TARGET.search(line)
+        matmul = (opcode in ("dot", "convolution")
+                  or (target is not None and _MATMUL_TARGET.search(target.group(1)) is not None))
+        if matmul and computation is not None:
+            computation_has_matmul[computation] = True
+        if opcode == "fusion" and (called := _CALLS.search(line)) is not None:
+            calls[name] = called.group(1)
+        table[name] = {"opcode": opcode, "op_name": op_name.group(1) if op_name else "",
+                       "matmul": matmul}
+    for name, called in calls.items():
+        table[name]["matmul"] = computation_has_matmul.get(called, False)
+    return table
+
+
+def _stats(event) -> dict:
+    return {str(name): value for name, value in event.stats}
+
+
+def _leaves(events: list) -> list:
+    """The events of one timeline that contain no other event: a CPU trace nests a while
+    loop's body thunks inside the loop's own event, which would count their time twice."""
+    ordered = sorted(events, key=lambda e: (e["start_ns"], -e["duration_ns"]))
+    return [event for event, after in zip(ordered, ordered[1:] + [None])
+            if after is None or after["start_ns"] >= event["start_ns"] + event["duration_ns"]]
+
+
+def _hlo_op(stats: dict) -> str | None:
+    """The HLO instruction an event ran: an ``hlo_op`` stat, or "hlo_op=..." in a kernel
+    annotation's text."""
+    if "hlo_op" in stats:
+        return str(stats["hlo_op"])
+    for value in stats.values():
+        if isinstance(value, str) and (found := _HLO_OP_STAT.search(value)):
+            return found.group(1)
+    return None
+
+
+def kernel_events(profile) -> list[dict]:
+    """Every kernel the trace saw run: {"name", "hlo_op", "start_ns", "duration_ns"}.
+
+    GPU (and TPU) traces have device planes ("/device:..."), whose events are the kernels.
+    A CPU trace has none: its XLA thunks are the host events that name an HLO instruction
+    (the others are Python, runtime and thread-pool markers). Zero-length markers and events
+    that contain others are dropped."""
+    device_planes = [p for p in profile.planes if p.name.startswith("/device:")]
+    planes = device_planes or [p for p in profile.planes if p.name.startswith("/host:")]
+    kernels = []
+    for plane in planes:
+        for line in plane.lines:
+            events = [{"name": event.name, "hlo_op": _hlo_op(_stats(event)),
+                       "start_ns": event.start_ns, "duration_ns": event.duration_ns}
+                      for event in line.events if event.duration_ns > 0]
+            if not device_planes:
+                events = [event for event in events if event["hlo_op"] is not None]
+            kernels.extend(_leaves(events))
+    return kernels
+
+
+def busy_ns(kernels: list[dict]) -> float:
+    """The length of the union of the kernels' [start, start + duration) intervals."""
+    total, end = 0.0, float("-inf")
+    for kernel in sorted(kernels, key=lambda k: k["start_ns"]):
+        start, stop = kernel["start_ns"], kernel["start_ns"] + kernel["duration_ns"]
+        if stop > end:
+            total += stop - max(start, end)
+            end = stop
+    return total
+
+
+def attribute(kernels: list[dict], instructions: dict, iters: int, phases=UPDATE_PHASES,
+              top: int = 25) -> dict:
+    """Sum the kernels' time per update by phase and direction (see module docstring).
+    A kernel whose instruction is not in ``instructions`` (another program's, or a library's
+    helper kernel without an annotation) counts under "unmatched"."""
+    per_phase = collections.defaultdict(lambda: {"ns": 0.0, "kernels": 0, "matmul_ns": 0.0})
+    per_op = collections.defaultdict(lambda: {"ns": 0.0, "kernels": 0})
+    for kernel in kernels:
+        info = instructions.get(kernel["hlo_op"] or "")
+        if info is None:
+            key, matmul = ("unmatched", "-"), False
+        else:
+            key, matmul = scope_path(info["op_name"], phases), info["matmul"]
+        entry = per_phase[key]
+        entry["ns"] += kernel["duration_ns"]
+        entry["kernels"] += 1
+        entry["matmul_ns"] += kernel["duration_ns"] if matmul else 0.0
+        op = per_op[kernel["hlo_op"] or kernel["name"]]
+        op["ns"] += kernel["duration_ns"]
+        op["kernels"] += 1
+    device_ns = sum(k["duration_ns"] for k in kernels)
+    table = [{"phase": phase, "direction": direction, "ms": v["ns"] / 1e6 / iters,
+              "share": v["ns"] / device_ns if device_ns else 0.0,
+              "kernels": v["kernels"] / iters, "matmul_ms": v["matmul_ns"] / 1e6 / iters}
+             for (phase, direction), v in sorted(per_phase.items(), key=lambda kv: -kv[1]["ns"])]
+    top_ops = []
+    for name, v in sorted(per_op.items(), key=lambda kv: -kv[1]["ns"])[:top]:
+        info = instructions.get(name, {})
+        top_ops.append({"hlo_op": name, "ms": v["ns"] / 1e6 / iters,
+                        "kernels": v["kernels"] / iters, "opcode": info.get("opcode"),
+                        "op_name": info.get("op_name"), "matmul": info.get("matmul")})
+    return {"device_ms": device_ns / 1e6 / iters, "busy_ms": busy_ns(kernels) / 1e6 / iters,
+            "kernels": len(kernels) / iters,
+            "matmul_ms": sum(row["matmul_ms"] for row in table), "phases": table,
+            "top": top_ops}
+
+
+def trace(fn, state, iters: int):
+    """Run ``state = fn(state)`` ``iters`` times under the profiler; returns (state, profile,
+    wall seconds per call)."""
+    folder = tempfile.mkdtemp(prefix="update_profile_")
+    with jax.profiler.trace(folder):
+        start = time.perf_counter()
+        for _ in range(iters):
+            state = jax.block_until_ready(fn(state))
+        wall_s = (time.perf_counter() - start) / iters
+    files = glob.glob(f"{folder}/**/*.xplane.pb", recursive=True)
+    if len(files) != 1:
+        raise RuntimeError(f"expected one .xplane.pb trace under {folder}, found {files}")
+    return state, jax.profiler.ProfileData.from_file(files[0]), wall_s
+
+
+def measure(env_name, method, size, seeds, precision, iters, top):
+    _, config, _, update, (states, batch, keys, env_steps), compile_s = compiled_update(
+        env_name, method, size, seeds, precision)
+    instructions = hlo_instructions(update.as_text())
+
+    def run(states):
+        return update(states, batch, keys, env_steps)[0]
+
+    with common.device_turn():
+        for _ in range(2):  # warm-up: first-run allocations and autotuning stay out of the trace
+            states = jax.block_until_ready(run(states))
+        states, profile, wall_s = trace(run, states, iters)
+    summary = attribute(kernel_events(profile), instructions, iters, top=top)
+    return {"env": env_name, "method": method, "size": config.size, "seeds": seeds,
+            "precision": precision, "iters": iters, "compile_s": compile_s,
+            "wall_ms": 1e3 * wall_s, **summary, "hlo_instructions": len(instructions),
+            "batch": [config.batch_size, config.batch_length],
+            "imag_horizon": config.imag_horizon, "device": jax.devices()[0].device_kind,
+            "date": common.utc_date(), "card": common.card_name(),
+            "git_sha": common.git_sha(), "command_line": common.command_line()}
+
+
+def report(record: dict) -> str:
+    head = (f"{record['env']} {record['method']} {record['size']}, {record['seeds']} seed(s): "
+            f"wall {record['wall_ms']:.2f} ms, device busy {record['busy_ms']:.2f} ms, "
+            f"kernels {record['device_ms']:.2f} ms ({record['kernels']:.0f}), "
+            f"matmul {record['matmul_ms']:.2f} ms")
+    top = common.markdown_table(record["top"], ["hlo_op", "opcode", "ms", "kernels", "matmul",
+                                                "op_name"])
+    return "\n\n".join([head, common.markdown_table(record["phases"], COLUMNS), top])
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.update_profile",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True, help="folder for the JSONL records")
+    parser.add_argument("--env", default="blind_cube")
+    parser.add_argument("--method", default="scaffolder", help="comma list")
+    parser.add_argument("--size", default="", help="comma list (default: the task's size)")
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--precision", default="bfloat16")
+    parser.add_argument("--iters", type=int, default=5, help="traced updates")
+    parser.add_argument("--top", type=int, default=25, help="instructions listed by time")
+    args = parser.parse_args(argv)
+    if args.iters < 1:
+        parser.error(f"--iters must be at least 1, got {args.iters}")
+    records = []
+    for method in args.method.split(","):
+        for size in (args.size.split(",") if args.size else [None]):
+            record = measure(args.env, method, size, args.seeds, args.precision, args.iters,
+                             args.top)
+            common.append_record(record, common.results_path(args.out))
+            records.append(record)
+            print(report(record), flush=True)
+    return records
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""benchmarks/update_profile.py: scope paths, kernel attribution with a known answer, and the
+script's record at the debug size."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from benchmarks import update_profile
+from scaffolder_jax.agent import UPDATE_PHASES, phase
+
+
+def test_scope_paths_strip_transforms_and_keep_only_update_scopes():
+    path = update_profile.scope_path
+    assert path("jit(update)/vmap(jvp(world_models))/jvp(observe)/while/body/dot_general") == (
+        "world_models/observe", "forward")
+    assert path("jit(update)/vmap(transpose(jvp(actor)))/imagine/vmap(Head)/mlp/h0/dot") == (
+        "actor/imagine", "backward")
+    assert path("jit(update)/vmap(jvp(Head))/mlp/h0") == ("other", "forward")
+    assert path("") == ("other", "forward")
+
+
+def test_a_phase_outside_the_list_is_refused():
+    with pytest.raises(ValueError, match="unknown update phase 'nope'.*world_models"):
+        phase("nope")
+    assert phase("observe") is not None and "observe" in UPDATE_PHASES
+
+
+def test_nested_events_count_once():
+    events = [{"name": "while", "start_ns": 0, "duration_ns": 100},
+              {"name": "a", "start_ns": 10, "duration_ns": 20},
+              {"name": "b", "start_ns": 40, "duration_ns": 20},
+              {"name": "c", "start_ns": 200, "duration_ns": 5}]
+    assert [e["name"] for e in update_profile._leaves(events)] == ["a", "b", "c"]
+    assert update_profile.busy_ns(events) == 105
+    assert update_profile.busy_ns(events[1:]) == 45
+
+
+def test_a_large_matmul_scope_takes_the_time_of_a_traced_program():
+    """Known answer: one scope multiplies 384x384 matrices eight times, the other negates
+    eight numbers; the trace must put most of the time, and every matmul, in the first."""
+    def program(x, y):
+        with jax.named_scope("big"):
+            for _ in range(8):
+                x = jnp.tanh(x @ x)
+        with jax.named_scope("small"):
+            y = -y
+        return x, y
+
+    compiled = jax.jit(program).lower(jnp.ones((384, 384)) / 384, jnp.ones(8)).compile()
+    state = (jnp.ones((384, 384)) / 384, jnp.ones(8))
+    step = lambda s: compiled(*s)  # noqa: E731
+    jax.block_until_ready(step(state))
+    _, profile, wall_s = update_profile.trace(step, state, iters=3)
+    instructions = update_profile.hlo_instructions(compiled.as_text())
+    assert any(info["matmul"] for info in instructions.values())
+    summary = update_profile.attribute(update_profile.kernel_events(profile), instructions, 3,
+                                       phases=("big", "small"))
+    by_phase = {row["phase"]: row for row in summary["phases"]}
+    assert by_phase["big"]["share"] > 0.5
+    assert by_phase["big"]["matmul_ms"] > 0
+    assert by_phase.get("small", {"matmul_ms": 0.0})["matmul_ms"] == 0
+    assert "unmatched" not in by_phase
+    assert 0 < summary["busy_ms"] <= 1e3 * wall_s * 1.01
+    assert summary["matmul_ms"] <= summary["device_ms"] + 1e-9
+
+
+@pytest.fixture(scope="module")
+def record(tmp_path_factory):
+    out = tmp_path_factory.mktemp("profile")
+    records = update_profile.main(["--env=blind_nav", "--method=scaffolder", "--size=debug",
+                                   "--iters=2", "--top=5", f"--out={out}"])
+    assert len(records) == 1 and len(list(out.glob("*-cpu.jsonl"))) == 1
+    return records[0]
+
+
+def test_the_update_profile_names_its_phases(record):
+    phases = {(row["phase"], row["direction"]) for row in record["phases"]}
+    # every piece of a Scaffolder update ran, and the world models' backward pass with them
+    for expected in ["world_models/observe", "world_models/encode", "world_models/optimizer",
+                     "actor/imagine", "full_actor/imagine", "critic", "full_critic", "commit"]:
+        assert any(path == expected or path.startswith(expected + "/")
+                   for path, _ in phases), (expected, sorted(phases))
+    assert ("world_models/observe", "backward") in phases
+    assert sum(row["share"] for row in record["phases"]) == pytest.approx(1.0)
+    assert record["kernels"] > 0 and len(record["top"]) == 5
+    assert 0 < record["busy_ms"] <= record["wall_ms"] * 1.01
+    assert record["hlo_instructions"] > 1000 and record["card"] == "cpu"
