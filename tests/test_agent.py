@@ -309,6 +309,8 @@ def preset_run(method):
     def update(ts, batch, key, env_step=0):
         return compiled(ts, batch, key, env_step)
 
+    update.hlo_text = compiled.as_text
+
     ts, all_metrics = ts0, []
     for i in range(3):
         ts, metrics = update(ts, random_batch(agent, seed=i), jax.random.PRNGKey(i), 0)
@@ -338,6 +340,10 @@ def test_preset(method):
     assert float(bad_metrics["nonfinite"]) == 1.0
     assert leaves_equal(bad_ts.params, ts.params) and leaves_equal(bad_ts.opt, ts.opt)
     assert int(bad_ts.updates) == 3 and int(bad_ts.skipped) == 1
+    # one is_finite per checked loss and gradient norm: XLA has not copied the check into the
+    # fusions that select each parameter (agent._commit's barrier)
+    checked = sum(name.startswith(("loss/", "grad_norm/")) for name in metrics)
+    assert update.hlo_text().count(" is-finite(") <= checked
     CHECKS[method](agent, ts, update, batch, all_metrics if method == "guided_obs" else metrics)
 
 
