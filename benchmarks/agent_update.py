@@ -15,6 +15,7 @@ the env's observation spec at B = 16, T = 64 (or the config's values). Records g
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -24,8 +25,9 @@ import numpy as np
 
 from benchmarks import common
 from envs_mjx import registry
+from experiments.run import UsageError, apply_dotted
 from scaffolder_jax.agent import Agent
-from scaffolder_jax.config import TASK_SETTINGS, apply_overrides, make_agent_config
+from scaffolder_jax.config import AgentConfig, TASK_SETTINGS, apply_overrides, make_agent_config
 
 COLUMNS = ["env", "method", "size", "seeds", "precision", "compile_s", "update_ms",
            "updates_per_s", "act_ms", "peak_mem_gb"]
@@ -55,13 +57,26 @@ def timed(fn, *args, iters: int):
     return statistics.median(times), out
 
 
-def compiled_update(env_name, method, size, seeds, precision):
+@dataclasses.dataclass(frozen=True)
+class _AgentTree:
+    """The ``agent.`` group of experiments.run's config tree, for its dotted overrides."""
+    agent: AgentConfig
+
+
+def compiled_update(env_name, method, size, seeds, precision, overrides=()):
     """The jitted, vmapped ``Agent.update`` of one configuration, compiled for random replay
-    data of the env's spec. Returns (env, config, agent, update, (states, batch, keys,
-    env_steps), compile_s): ``update(*args)`` runs one update of every seed."""
+    data of the env's spec. ``overrides``: ``(dotted key, text)`` pairs as experiments.run
+    takes them (``("agent.rssm.unroll", "4")``). Returns (env, config, agent, update, (states,
+    batch, keys, env_steps), compile_s): ``update(*args)`` runs one update of every seed."""
     env = registry.make(env_name)
     config = make_agent_config(method, size, task=env_name if env_name in TASK_SETTINGS else None)
     config = apply_overrides(config, {"precision": precision})
+    tree = _AgentTree(config)
+    for key, text in overrides:
+        if not key.startswith("agent."):
+            raise UsageError(f"override --{key}: only agent.* fields change an update")
+        tree = apply_dotted(tree, key, text)
+    config = tree.agent
     agent = Agent(config, env.obs_spec, env.action_spec)
     rng = np.random.default_rng(0)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)

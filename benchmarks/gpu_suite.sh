@@ -85,6 +85,7 @@ HAND_20="hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 2
 HAND_4096="hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2"
 CUBE_LARGE_NOHOIST="cube_large_nohoist|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3 --agent.rssm.hoist_weight_grads=False"
 PROFILE_LARGE="profile_large|python3 -m benchmarks.update_profile --out $out --env=blind_cube --method=scaffolder,dreamerv3 --size=large --iters=5"
+PROFILE_UNROLL="profile_unroll|python3 -m benchmarks.update_profile --out $out --env=blind_cube --method=scaffolder --size=large --iters=5 --agent.rssm.unroll=4 --agent.imag_unroll=3"
 PROFILE_PICK="profile_pick|python3 -m benchmarks.update_profile --out $out --env=blind_pick --method=scaffolder --size=small --iters=5"
 RSSM_LARGE="rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large --hoist_weight_grads false,true"
 RSSM_LARGE_GRAPHS="rssm_large_graphs|env XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python3 -m benchmarks.rssm_step --out $out --sizes large"
@@ -179,9 +180,11 @@ case "${1:-envs}" in
     ;;
   profile)  # issue 7: where the large update's 106 ms go (per scope, forward/backward,
     # matmul or not; benchmarks/update_profile.py), dreamerv3's beside it, and the small
-    # blind_pick update's: two processes compile side by side and take turns to trace
+    # blind_pick update's, and the large one with its scans unrolled (4 observe, 3 imagine
+    # steps an iteration): three processes compile side by side and take turns to trace
     together ${SIDE_LIMIT:-420} \
       "$PROFILE_LARGE" \
+      "$PROFILE_UNROLL" \
       "$PROFILE_PICK"
     ;;
   train_quick)  # train_small without the host loop, for a call cut short by the device time left

@@ -2,7 +2,8 @@
 kernel's time summed by the piece of the update it belongs to.
 
     python -m benchmarks.update_profile --out DIR [--env=blind_cube] [--method=scaffolder] \
-        [--size=large] [--seeds=1] [--iters=5] [--precision=bfloat16] [--top=25]
+        [--size=large] [--seeds=1] [--iters=5] [--precision=bfloat16] [--top=25] \
+        [--agent.rssm.unroll=4 ...]
 
 ``throughput.py`` says how fast an update is and ``update_flops.py`` how much matmul work it
 holds; neither says where the rest of the time goes. This script compiles the update as
@@ -11,7 +12,8 @@ holds; neither says where the rest of the time goes. This script compiles the up
 no TensorBoard needed). Each device kernel (on CPU: each XLA thunk) is matched to the HLO
 instruction it ran, and through that instruction's ``op_name`` metadata to the update's named
 scopes (``agent.UPDATE_PHASES``: world_models/observe, actor/imagine, critic, ...), forward or
-backward (a ``transpose`` in the name stack is a backward pass).
+backward (a ``transpose`` in the name stack is a backward pass). ``--agent.<field>=<value>``
+overrides change the agent's config as experiments.run's do.
 
 Per configuration, one JSON record: ``wall_ms`` (one update, host clock), ``device_ms`` (kernel
 time per update, summed), ``busy_ms`` (the union of kernel intervals: time the device was doing
@@ -200,9 +202,9 @@ def trace(fn, state, iters: int):
     return state, jax.profiler.ProfileData.from_file(files[0]), wall_s
 
 
-def measure(env_name, method, size, seeds, precision, iters, top):
+def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
     _, config, _, update, (states, batch, keys, env_steps), compile_s = compiled_update(
-        env_name, method, size, seeds, precision)
+        env_name, method, size, seeds, precision, overrides)
     instructions = hlo_instructions(update.as_text())
 
     def run(states):
@@ -214,7 +216,8 @@ def measure(env_name, method, size, seeds, precision, iters, top):
         states, profile, wall_s = trace(run, states, iters)
     summary = attribute(kernel_events(profile), instructions, iters, top=top)
     return {"env": env_name, "method": method, "size": config.size, "seeds": seeds,
-            "precision": precision, "iters": iters, "compile_s": compile_s,
+            "precision": precision, "overrides": [f"--{k}={v}" for k, v in overrides],
+            "iters": iters, "compile_s": compile_s,
             "wall_ms": 1e3 * wall_s, **summary, "hlo_instructions": len(instructions),
             "batch": [config.batch_size, config.batch_length],
             "imag_horizon": config.imag_horizon, "device": jax.devices()[0].device_kind,
@@ -223,7 +226,9 @@ def measure(env_name, method, size, seeds, precision, iters, top):
 
 
 def report(record: dict) -> str:
-    head = (f"{record['env']} {record['method']} {record['size']}, {record['seeds']} seed(s): "
+    changed = " ".join(record.get("overrides", []))
+    head = (f"{record['env']} {record['method']} {record['size']}, {record['seeds']} seed(s)"
+            f"{' ' + changed if changed else ''}: "
             f"wall {record['wall_ms']:.2f} ms, device busy {record['busy_ms']:.2f} ms, "
             f"kernels {record['device_ms']:.2f} ms ({record['kernels']:.0f}), "
             f"matmul {record['matmul_ms']:.2f} ms")
@@ -243,14 +248,15 @@ def main(argv=None):
     parser.add_argument("--precision", default="bfloat16")
     parser.add_argument("--iters", type=int, default=5, help="traced updates")
     parser.add_argument("--top", type=int, default=25, help="instructions listed by time")
-    args = parser.parse_args(argv)
+    args, extra = common.parse_with_dotted(parser, argv)
     if args.iters < 1:
         parser.error(f"--iters must be at least 1, got {args.iters}")
+    overrides = [tuple(e[2:].split("=", 1)) for e in extra]
     records = []
     for method in args.method.split(","):
         for size in (args.size.split(",") if args.size else [None]):
             record = measure(args.env, method, size, args.seeds, args.precision, args.iters,
-                             args.top)
+                             args.top, overrides)
             common.append_record(record, common.results_path(args.out))
             records.append(record)
             print(report(record), flush=True)

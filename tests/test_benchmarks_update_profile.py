@@ -64,6 +64,17 @@ def test_a_large_matmul_scope_takes_the_time_of_a_traced_program():
     assert summary["matmul_ms"] <= summary["device_ms"] + 1e-9
 
 
+def test_an_override_outside_the_agent_config_is_refused():
+    from experiments.run import UsageError
+
+    with pytest.raises(UsageError, match="unknown field 'nope'.*valid fields: .*rssm"):
+        update_profile.main(["--env=blind_nav", "--size=debug", "--out=/tmp/unused",
+                             "--agent.nope=1"])
+    with pytest.raises(UsageError, match="only agent"):
+        update_profile.main(["--env=blind_nav", "--size=debug", "--out=/tmp/unused",
+                             "--run.num_envs=4"])
+
+
 @pytest.fixture(scope="module")
 def record(tmp_path_factory):
     out = tmp_path_factory.mktemp("profile")
