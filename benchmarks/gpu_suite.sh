@@ -11,6 +11,7 @@
 # The small-size stage comes first: it holds four targets with no GPU record at all. If the
 # device time left allows one short call only, run train_quick with SIDE_LIMIT set to fit it.
 #   bash benchmarks/gpu_suite.sh train_small    # the small-size targets and host loop, 5 side by side
+#   bash benchmarks/gpu_suite.sh profile        # where the large update's time goes; fused or not
 #   bash benchmarks/gpu_suite.sh compile_next   # issue 7: large time to first step, 3 settings; dreamerv3
 #   bash benchmarks/gpu_suite.sh compile_warm   # the large run alone: cold, then warm cache
 #   bash benchmarks/gpu_suite.sh compile_parts  # each part's GPU compile, 3 XLA settings
@@ -85,6 +86,7 @@ HAND_20="hand_20|python3 -m benchmarks.hand_env --out $out --envs 1024 --touch 2
 HAND_4096="hand_4096|python3 -m benchmarks.hand_env --out $out --envs 4096 --touch 92 --steps 25 --repeats 2"
 CUBE_LARGE_NOHOIST="cube_large_nohoist|$tp --env=blind_cube --method=scaffolder --size=large --train_ratio=16 --seeds=1 --num_envs=256 --chunks=3 --agent.rssm.hoist_weight_grads=False"
 PROFILE_LARGE="profile_large|python3 -m benchmarks.update_profile --out $out --env=blind_cube --method=scaffolder,dreamerv3 --size=large --iters=5"
+PROFILE_UNFUSED="profile_unfused|python3 -m benchmarks.update_profile --out $out --env=blind_cube --method=scaffolder --size=large --iters=5 --agent.imag_fused=False"
 PROFILE_UNROLL="profile_unroll|python3 -m benchmarks.update_profile --out $out --env=blind_cube --method=scaffolder --size=large --iters=5 --agent.rssm.unroll=4 --agent.imag_unroll=3"
 PROFILE_PICK="profile_pick|python3 -m benchmarks.update_profile --out $out --env=blind_pick --method=scaffolder --size=small --iters=5"
 RSSM_LARGE="rssm_large|python3 -m benchmarks.rssm_step --out $out --sizes large --hoist_weight_grads false,true"
@@ -180,12 +182,16 @@ case "${1:-envs}" in
     ;;
   profile)  # issue 7: where the large update's 106 ms go (per scope, forward/backward,
     # matmul or not; benchmarks/update_profile.py), dreamerv3's beside it, and the small
-    # blind_pick update's, and the large one with its scans unrolled (4 observe, 3 imagine
-    # steps an iteration): three processes compile side by side and take turns to trace
-    together ${SIDE_LIMIT:-420} \
+    # blind_pick update's; the large one also with the two actors' rollouts in two scans
+    # (imag_fused off: the code before 2026-12-18's third session) and with its scans
+    # unrolled (4 observe, 3 imagine steps an iteration); the RSSM floor, now with the fused
+    # rollouts' 2 x 1024-row step. Five processes compile side by side, take turns to time
+    together ${SIDE_LIMIT:-480} \
       "$PROFILE_LARGE" \
+      "$PROFILE_UNFUSED" \
       "$PROFILE_UNROLL" \
-      "$PROFILE_PICK"
+      "$PROFILE_PICK" \
+      "$RSSM_LARGE"
     ;;
   train_quick)  # train_small without the host loop, for a call cut short by the device time left
     together ${SIDE_LIMIT:-400} \

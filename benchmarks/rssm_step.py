@@ -49,9 +49,11 @@ autodiff) or after it (true: ``rssm.hoist_weight_grads``, one matmul per kernel 
 rows). Only obs_step's forward+backward differs between the two.
 
 Rollouts per update: 2 for presets with pi+ (scaffolder: pi+ in the scaffolded WM and NLI for
-pi-), else 1 (dreamerv3). NLI's two GRU steps per imagined step (scaffolded prior, target
-posterior) are independent and count once; the embed head and the target posterior that follow
-the scaffolded step are not included, so the floor stays a lower bound. The dual presets'
+pi-), else 1 (dreamerv3). Where both run in one scan (``agent.fuses_actor_steps``: scaffolder
+by default), each imagined step is one scaffolded prior step on both rollouts' rows stacked
+(2 x B*T), timed as such (``img_pair_step*``), and the floor counts H such steps instead of 2H
+single ones (``imag_scans``). NLI's target posterior step and embed head follow the scaffolded
+step and are not included, so the floor stays a lower bound. The dual presets'
 observe steps both world models as one cell vmapped over a cell axis (``rssm.observe``: one
 batched matmul per layer for both); it is timed as such (``obs_pair_step*``) and their floor
 uses that time.
@@ -76,6 +78,7 @@ import jax.numpy as jnp
 from benchmarks import common, flops
 from scaffolder_jax import config as config_lib
 from scaffolder_jax import rssm as rssm_lib
+from scaffolder_jax.agent import fuses_actor_steps
 from scaffolder_jax.world_model import compute_dtype
 
 f32 = jnp.float32
@@ -188,9 +191,10 @@ def time_compiled(compiled, args: tuple, repeats: int) -> float:
 def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: int,
                  repeats: int, unroll: int = 1) -> dict:
     """Per-step microseconds of obs_step (batch B, T steps; ``obs_pair``: two cells as one
-    batched cell, Scaffolder's observe) and img_step (B*T, H steps), all scans unrolling
+    batched cell, Scaffolder's observe) and img_step (B*T, H steps; ``img_pair``: 2 x B*T, the
+    two rollouts of one fused scan), all scans unrolling
     ``unroll`` steps per loop iteration, the observe scan's weight gradients placed as
-    ``config.rssm.hoist_weight_grads`` says. All six scans (each forward, and forward+backward)
+    ``config.rssm.hoist_weight_grads`` says. All eight scans (each forward, and forward+backward)
     compile first, then are timed in one device turn (benchmarks.common.device_turn)."""
     rssm = make_rssm(config)
     params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), action_size, embed_size)
@@ -200,7 +204,8 @@ def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: i
     cases = {"obs": (obs_scan(rssm, unroll, hoist), batch, length, embed_size, True),
              "obs_pair": (obs_scan(rssm, unroll, hoist, cells=2), batch, length, embed_size,
                           True),
-             "img": (img_scan(rssm, unroll), batch * length, horizon, None, False)}
+             "img": (img_scan(rssm, unroll), batch * length, horizon, None, False),
+             "img_pair": (img_scan(rssm, unroll), 2 * batch * length, horizon, None, False)}
     timed, compile_s = [], 0.0
     for name, (run, width, steps, embed, with_params) in cases.items():
         floats, rest = step_inputs(rssm, jax.random.PRNGKey(1), steps, width, action_size, embed)
@@ -233,9 +238,11 @@ def floor(config: config_lib.AgentConfig, times: dict) -> dict:
     rollouts, cells = imag_rollouts(config.method), observe_cells(config.method)
     length, horizon = config.batch_length, config.imag_horizon
     obs_us = times["obs_pair_step_fwdbwd_us" if cells == 2 else "obs_step_fwdbwd_us"]
-    floor_us = length * obs_us + horizon * rollouts * times["img_step_fwdbwd_us"]
-    return {"imag_rollouts": rollouts, "observe_cells": cells,
-            "sequential_steps_per_update": length + horizon * rollouts,
+    scans = 1 if fuses_actor_steps(config) else rollouts
+    img_us = times["img_pair_step_fwdbwd_us" if scans < rollouts else "img_step_fwdbwd_us"]
+    floor_us = length * obs_us + horizon * scans * img_us
+    return {"imag_rollouts": rollouts, "imag_scans": scans, "observe_cells": cells,
+            "sequential_steps_per_update": length + horizon * scans,
             "floor_update_ms": floor_us / 1e3, "floor_updates_per_s": 1e6 / floor_us}
 
 

@@ -40,8 +40,8 @@ from scaffolder_jax.behavior import (FULL_STATE, TARGET_STATE, Actor, Critic, ac
                                      critic_loss, input_size, named_state, slow_update,
                                      state_input)
 from scaffolder_jax.config import AgentConfig, OptConfig, validate_method
-from scaffolder_jax.imagine import (imagine, imagine_nested, imagine_noise_shapes,
-                                    nested_noise_shapes)
+from scaffolder_jax.imagine import (imagine, imagine_nested, imagine_nested_and_full,
+                                    imagine_noise_shapes, nested_noise_shapes)
 from scaffolder_jax.world_model import WorldModel, compute_dtype, select_keys
 
 f32 = jnp.float32
@@ -49,10 +49,11 @@ sg = jax.lax.stop_gradient
 
 # The named scopes of one update, outermost first where they nest: the world-model step
 # (encode, observe, the heads' losses, their optimiser steps), each actor step (imagine, then
-# the critic's values and the actor loss), each critic step, and the final commit.
+# the critic's values and the actor loss; "actors" where both share one rollout scan), each
+# critic step, and the final commit.
 UPDATE_PHASES = ("world_models", "encode", "observe", "wm_losses", "full_wm_losses",
-                 "actor", "full_actor", "imagine", "actor_loss", "critic", "full_critic",
-                 "optimizer", "commit")
+                 "actor", "full_actor", "actors", "imagine", "actor_loss", "critic",
+                 "full_critic", "optimizer", "commit")
 
 
 def phase(name: str):
@@ -76,6 +77,15 @@ def make_optimizer(config: OptConfig) -> optax.GradientTransformation:
     """Global-norm clip → Adam(β 0.9, 0.999) → constant learning rate (spec §3.6)."""
     return optax.chain(optax.clip_by_global_norm(config.clip),
                        optax.adam(config.lr, b1=0.9, b2=0.999, eps=config.eps))
+
+
+def fuses_actor_steps(config: AgentConfig) -> bool:
+    """π⁺ and π⁻ train from one rollout scan (config.AgentConfig.imag_fused): π⁺ trains, both
+    imagine in the scaffolded WM, and π⁻'s loss reads nothing of π⁺ (no BC term)."""
+    method = config.method
+    has_explore_policy = method.arch == "dual" and method.full_policy_rollout_every > 0
+    return (config.imag_fused and has_explore_policy and method.train_policy_in_full_wm
+            and not method.bc_weight)
 
 
 def _all_finite(tree) -> jax.Array:
@@ -127,6 +137,10 @@ class Agent:
     def has_explore_policy(self) -> bool:
         """π⁺ exists, trains and collects."""
         return self.dual and self.method.full_policy_rollout_every > 0
+
+    @property
+    def fuses_actor_steps(self) -> bool:
+        return fuses_actor_steps(self.config)
 
     @property
     def guided(self) -> bool:
@@ -329,16 +343,20 @@ class Agent:
         # 3-5. Actors (each trajectory generated once, with the pre-update actor), then critics.
         retnorm = dict(ts.retnorm)
         trajs = {}
-        if self.has_explore_policy:
-            loss_fn = lambda p: self._full_actor_loss(p, params, starts, terminal,  # noqa: E731
-                                                      ts.retnorm["full_actor"],
-                                                      noise["full_imag"])
-            trajs["full_critic"], retnorm["full_actor"] = self._actor_step(
-                "full_actor", loss_fn, params, opt, metrics, grads_norms)
-        loss_fn = lambda p: self._actor_loss(p, params, starts, terminal,  # noqa: E731
-                                             ts.retnorm["actor"], noise["imag"])
-        trajs["critic"], retnorm["actor"] = self._actor_step("actor", loss_fn, params, opt,
-                                                             metrics, grads_norms)
+        if self.fuses_actor_steps:
+            trajs, new_retnorm = self._actor_pair_step(params, starts, terminal, ts.retnorm,
+                                                       noise, opt, metrics, grads_norms)
+            retnorm.update(new_retnorm)
+        else:
+            if self.has_explore_policy:
+                loss_fn = lambda p: self._full_actor_loss(  # noqa: E731
+                    p, params, starts, terminal, ts.retnorm["full_actor"], noise["full_imag"])
+                trajs["full_critic"], retnorm["full_actor"] = self._actor_step(
+                    "full_actor", loss_fn, params, opt, metrics, grads_norms)
+            loss_fn = lambda p: self._actor_loss(p, params, starts, terminal,  # noqa: E731
+                                                 ts.retnorm["actor"], noise["imag"])
+            trajs["critic"], retnorm["actor"] = self._actor_step("actor", loss_fn, params, opt,
+                                                                 metrics, grads_norms)
         slow = dict(ts.slow)
         for name, (traj, returns) in trajs.items():
             self._critic_step(name, traj, returns, params, slow, opt, metrics, grads_norms,
@@ -377,10 +395,49 @@ class Agent:
                 loss_fn, has_aux=True)(params[name])
             params[name], opt[name], grads_norms[name] = self._apply(name, params[name], grads,
                                                                      opt[name])
-        metrics[f"loss/{name}"] = loss
-        metrics.update({k if k.startswith("loss/") else f"{name}/{k}": v
-                        for k, v in mets.items()})
+        _record_actor(name, loss, mets, metrics)
         return (jax.tree.map(sg, traj), returns), retnorm
+
+    def _actor_pair_step(self, params, starts, terminal, retnorms, noise, opt, metrics,
+                         grads_norms):
+        """π⁺'s and π⁻'s optimiser steps from one rollout scan (``fuses_actor_steps``;
+        mutates params/opt/metrics). The loss differentiated is their sum: neither rollout
+        reads the other actor's params, so its gradient w.r.t. each actor is that actor's own
+        loss gradient, as in two separate steps. Returns ({critic name: (traj, returns)},
+        {actor name: new retnorm stats})."""
+        names = ("full_actor", "actor")
+        cfg = self.config
+
+        def loss_fn(actor_params):
+            with phase("imagine"):
+                nested, full = imagine_nested_and_full(
+                    self.wm, params["wm"], self.full_wm, params["full_wm"], self.actor,
+                    actor_params["actor"], self.full_actor, actor_params["full_actor"],
+                    starts["post"], starts["full_post"], terminal, cfg.imag_horizon,
+                    noise["imag"], noise["full_imag"], cfg.discount)
+            outs = {}
+            with phase("actor_loss"):
+                for name, (traj, dist, rewards) in zip(names, (full, nested)):
+                    critic = self.full_critic if name == "full_actor" else self.critic
+                    values = critic.mean(params[_CRITIC_OF[name]], traj)
+                    loss, (returns, retnorm, mets) = actor_loss(
+                        getattr(self, name), cfg, traj, dist, rewards, values, retnorms[name])
+                    outs[name] = (loss, traj, returns, retnorm, mets)
+            return sum(outs[name][0] for name in names), outs
+
+        with phase("actors"):
+            (_, outs), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                {name: params[name] for name in names})
+            for name in names:
+                params[name], opt[name], grads_norms[name] = self._apply(
+                    name, params[name], grads[name], opt[name])
+        trajs, new_retnorms = {}, {}
+        for name in names:
+            loss, traj, returns, retnorm, mets = outs[name]
+            _record_actor(name, loss, mets, metrics)
+            trajs[_CRITIC_OF[name]] = (jax.tree.map(sg, traj), returns)
+            new_retnorms[name] = retnorm
+        return trajs, new_retnorms
 
     def _critic_step(self, name, traj, returns, params, slow, opt, metrics, grads_norms,
                      updates):
@@ -458,6 +515,15 @@ class Agent:
                                 skipped=ts.skipped + (~finite).astype(jnp.int32))
         metrics = {k: jnp.asarray(v, f32) for k, v in metrics.items()}
         return new_ts, metrics
+
+
+_CRITIC_OF = {"actor": "critic", "full_actor": "full_critic"}
+
+
+def _record_actor(name: str, loss, mets: dict, metrics: dict) -> None:
+    """An actor step's loss and metrics under its name (loss terms keep theirs)."""
+    metrics[f"loss/{name}"] = loss
+    metrics.update({k if k.startswith("loss/") else f"{name}/{k}": v for k, v in mets.items()})
 
 
 def _flatten_shapes(shapes: dict) -> dict:

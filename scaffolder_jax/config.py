@@ -340,6 +340,11 @@ class AgentConfig:
     # (rssm.imagine) and NLI (imagine.imagine_nested). See validate_unroll. (The lambda returns
     # are always unrolled whole: behavior.actor_loss says why.)
     imag_unroll: int = 1
+    # π⁻'s NLI and π⁺'s rollout in one scan where both roll the scaffolded WM (scaffolder and
+    # the dual presets without BC): each step's scaffolded prior then runs once on both
+    # batches stacked (imagine.imagine_nested_and_full). Same values up to float rounding;
+    # False runs the two actor steps one after the other.
+    imag_fused: bool = True
     batch_size: int = 16
     batch_length: int = 64
     budget: int = 1_000_000        # env steps; only the guided_obs schedule reads it

@@ -32,6 +32,34 @@ def imagine_noise_shapes(wm: WorldModel, batch: int, horizon: int) -> dict:
     return rssm_lib.imagine_noise_shapes(wm.rssm, batch, wm.action_size, horizon)
 
 
+def _plain_trajectory(wm: WorldModel, wm_params, states: dict, actions, start_terminal,
+                      prefix: str, discount: float):
+    """(traj, rewards) of a rollout in ``wm``: its states' parts, actions, continues, weights;
+    rewards from ``wm``'s reward head."""
+    feats = rssm_lib.feat(states)
+    rewards = wm.reward(wm_params, feats)[1:]
+    traj = {**named_state(states, prefix), "action": actions}
+    traj["cont"] = _continues(wm, wm_params, feats, start_terminal)
+    traj["weight"] = trajectory_weights(traj["cont"], discount)
+    return traj, rewards
+
+
+def _nested_trajectory(full_wm: WorldModel, full_params, states: dict, full_states: dict,
+                       actions, start_terminal, discount: float):
+    """(traj, rewards) of an NLI rollout: both chains' parts; R⁺ and C⁺ read s⁺."""
+    full_feats = rssm_lib.feat(full_states)
+    rewards = full_wm.reward(full_params, full_feats)[1:]
+    traj = {**named_state(states), **named_state(full_states, "full_"), "action": actions}
+    traj["cont"] = _continues(full_wm, full_params, full_feats, start_terminal)
+    traj["weight"] = trajectory_weights(traj["cont"], discount)
+    return traj, rewards
+
+
+def _stack_first(first, later):
+    """Index 0 (the start) before the scan's H outputs, on every leaf."""
+    return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], 0), first, later)
+
+
 def imagine(wm: WorldModel, wm_params, actor: Actor, actor_params, start: dict, start_terminal,
             horizon: int, noise: dict, prefix: str, discount: float):
     """Standard imagination in ``wm`` from its posterior ``start`` (N, ...).
@@ -44,11 +72,8 @@ def imagine(wm: WorldModel, wm_params, actor: Actor, actor_params, start: dict, 
     states, actions, actor_dist = rssm_lib.imagine(wm.rssm, wm_params["rssm"], start, policy,
                                                    horizon, noise,
                                                    unroll=wm.config.imag_unroll)
-    feats = rssm_lib.feat(states)
-    rewards = wm.reward(wm_params, feats)[1:]
-    traj = {**named_state(states, prefix), "action": actions}
-    traj["cont"] = _continues(wm, wm_params, feats, start_terminal)
-    traj["weight"] = trajectory_weights(traj["cont"], discount)
+    traj, rewards = _plain_trajectory(wm, wm_params, states, actions, start_terminal, prefix,
+                                      discount)
     return traj, actor_dist, rewards
 
 
@@ -58,6 +83,20 @@ def nested_noise_shapes(target_wm: WorldModel, batch: int, horizon: int) -> dict
     return {"full_latent": (horizon, batch, r.stoch, r.classes),
             "post_latent": (horizon, batch, r.stoch, r.classes),
             "action": (horizon + 1, batch, target_wm.action_size)}
+
+
+def _target_follows(target_cell, full_wm: WorldModel, full_params, act, state: dict,
+                    full_state: dict, action, post_noise, action_noise, real_embed):
+    """NLI steps 2-4 once s⁺_{t+1} is known: ê⁻_{t+1} from the embed head (or ``real_embed``),
+    the target posterior step, π⁻'s next action. Returns (s⁻_{t+1}, a_{t+1}, π⁻'s outputs)."""
+    t_rssm, t_rssm_params = target_cell
+    if real_embed is None:
+        embed = full_wm.predict_embed(full_params, rssm_lib.feat(full_state))
+    else:
+        embed = real_embed
+    state = rssm_lib.post_step(t_rssm, t_rssm_params, state, action, embed, post_noise)
+    action, dist = act(named_state(state), action_noise)
+    return state, action, dist
 
 
 def imagine_nested(target_wm: WorldModel, target_params, full_wm: WorldModel, full_params,
@@ -75,30 +114,73 @@ def imagine_nested(target_wm: WorldModel, target_params, full_wm: WorldModel, fu
     """
     act = actor.policy(actor_params)
     action0, dist0 = act(named_state(start), noise["action"][0])
-    t_rssm, t_rssm_params = target_wm.cell(target_params)
+    target_cell = target_wm.cell(target_params)
     f_rssm, f_rssm_params = full_wm.cell(full_params)
 
     def step(carry, xs):
         state, full_state, action = carry
         full_noise, post_noise, action_noise, real_embed = xs
         full_state = rssm_lib.img_step(f_rssm, f_rssm_params, full_state, action, full_noise)
-        if real_embed is None:
-            embed = full_wm.predict_embed(full_params, rssm_lib.feat(full_state))
-        else:
-            embed = real_embed
-        state = rssm_lib.post_step(t_rssm, t_rssm_params, state, action, embed, post_noise)
-        action, dist = act(named_state(state), action_noise)
+        state, action, dist = _target_follows(target_cell, full_wm, full_params, act, state,
+                                              full_state, action, post_noise, action_noise,
+                                              real_embed)
         return (state, full_state, action), (state, full_state, action, dist)
 
     xs = (noise["full_latent"], noise["post_latent"], noise["action"][1:], embed_override)
     _, rest = jax.lax.scan(step, (start, full_start, action0), xs,
                            unroll=target_wm.config.imag_unroll)
-    stack = lambda first, later: jnp.concatenate([first[None], later], 0)  # noqa: E731
-    states, full_states, actions, actor_dist = jax.tree.map(
-        stack, (start, full_start, action0, dist0), rest)
-    full_feats = rssm_lib.feat(full_states)
-    rewards = full_wm.reward(full_params, full_feats)[1:]
-    traj = {**named_state(states), **named_state(full_states, "full_"), "action": actions}
-    traj["cont"] = _continues(full_wm, full_params, full_feats, start_terminal)
-    traj["weight"] = trajectory_weights(traj["cont"], discount)
+    states, full_states, actions, actor_dist = _stack_first((start, full_start, action0, dist0),
+                                                            rest)
+    traj, rewards = _nested_trajectory(full_wm, full_params, states, full_states, actions,
+                                       start_terminal, discount)
     return traj, actor_dist, rewards
+
+
+def imagine_nested_and_full(target_wm: WorldModel, target_params, full_wm: WorldModel,
+                            full_params, actor: Actor, actor_params, full_actor: Actor,
+                            full_actor_params, start: dict, full_start: dict, start_terminal,
+                            horizon: int, nested_noise: dict, full_noise: dict,
+                            discount: float):
+    """:func:`imagine_nested` for π⁻ and :func:`imagine` in the scaffolded WM for π⁺ (prefix
+    "full_"), as one scan. Both roll the scaffolded prior forward from the same starts s⁺, so
+    each step's prior runs once, on the two batches stacked (2N rows): one loop of H steps
+    instead of two, and each of its matmuls twice as tall. The results are the two functions'
+    (same noise, same values up to float rounding): ((traj, actor_dist, rewards) of NLI, the
+    same of π⁺). ``nested_noise``: :func:`nested_noise_shapes`; ``full_noise``:
+    :func:`imagine_noise_shapes`."""
+    act, full_act = actor.policy(actor_params), full_actor.policy(full_actor_params)
+    action0, dist0 = act(named_state(start), nested_noise["action"][0])
+    full_action0, full_dist0 = full_act(named_state(full_start, "full_"), full_noise["action"][0])
+    target_cell = target_wm.cell(target_params)
+    f_rssm, f_rssm_params = full_wm.cell(full_params)
+    rows = start_terminal.shape[0]
+    stack = lambda a, b: jax.tree.map(lambda x, y: jnp.concatenate([x, y], 0), a, b)  # noqa: E731
+    split = lambda tree: (jax.tree.map(lambda x: x[:rows], tree),  # noqa: E731
+                          jax.tree.map(lambda x: x[rows:], tree))
+
+    def step(carry, xs):
+        state, nested_full, own_full, action, full_action = carry
+        nested_latent, post_noise, action_noise, full_latent, full_action_noise = xs
+        both = rssm_lib.img_step(f_rssm, f_rssm_params, stack(nested_full, own_full),
+                                 jnp.concatenate([action, full_action], 0),
+                                 jnp.concatenate([nested_latent, full_latent], 0))
+        nested_full, own_full = split(both)
+        state, action, dist = _target_follows(target_cell, full_wm, full_params, act, state,
+                                              nested_full, action, post_noise, action_noise,
+                                              None)
+        full_action, full_dist = full_act(named_state(own_full, "full_"), full_action_noise)
+        return ((state, nested_full, own_full, action, full_action),
+                (state, nested_full, action, dist, own_full, full_action, full_dist))
+
+    xs = (nested_noise["full_latent"], nested_noise["post_latent"], nested_noise["action"][1:],
+          full_noise["latent"], full_noise["action"][1:])
+    carry = (start, full_start, full_start, action0, full_action0)
+    _, rest = jax.lax.scan(step, carry, xs, unroll=target_wm.config.imag_unroll)
+    first = (start, full_start, action0, dist0, full_start, full_action0, full_dist0)
+    (states, nested_fulls, actions, actor_dist, own_fulls, full_actions,
+     full_dist) = _stack_first(first, rest)
+    traj, rewards = _nested_trajectory(full_wm, full_params, states, nested_fulls, actions,
+                                       start_terminal, discount)
+    full_traj, full_rewards = _plain_trajectory(full_wm, full_params, own_fulls, full_actions,
+                                                start_terminal, "full_", discount)
+    return (traj, actor_dist, rewards), (full_traj, full_dist, full_rewards)

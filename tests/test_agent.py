@@ -347,6 +347,30 @@ def test_preset(method):
     CHECKS[method](agent, ts, update, batch, all_metrics if method == "guided_obs" else metrics)
 
 
+@_shares_preset_run("scaffolder")
+def test_one_rollout_scan_for_both_actors_equals_two_actor_steps():
+    """π⁺ and π⁻ (NLI) imagined in one scan (config imag_fused, the default) update every
+    parameter as the two actor steps one after the other do, with two fewer while loops (one
+    rollout forward, one backward)."""
+    agent, _, ts0, update, batch, _, _ = preset_run("scaffolder")
+    separate = make_agent("scaffolder", PRESET_SPECS["scaffolder"],
+                          **PRESET_OVERRIDES["scaffolder"], imag_fused=False)
+    assert agent.fuses_actor_steps and not separate.fuses_actor_steps
+    key = jax.random.PRNGKey(3)
+    separate_update = compile_cpu(separate.update, ts0, batch, key, 0)
+    fused_ts, fused_metrics = update(ts0, batch, key, 0)
+    ts, metrics = separate_update(ts0, batch, key, 0)
+    assert set(fused_metrics) == set(metrics)
+    for name in metrics:
+        np.testing.assert_allclose(fused_metrics[name], metrics[name], rtol=1e-5, atol=1e-6,
+                                   err_msg=name)
+    for a, b in zip(jax.tree.leaves(fused_ts), jax.tree.leaves(ts)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert not leaves_equal(ts.params["full_actor"], ts0.params["full_actor"])
+    loops = lambda text: text.count(" while(")  # noqa: E731
+    assert loops(update.hlo_text()) == loops(separate_update.as_text()) - 2
+
+
 @_shares_preset_run("no_scaff_explore")
 def test_vmap_over_seeds_equals_separate_runs():
     agent, init, _, update, _, _, _ = preset_run("no_scaff_explore")

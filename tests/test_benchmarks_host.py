@@ -12,6 +12,7 @@ import pytest
 from benchmarks import common, host_loop, rssm_step
 from scaffolder_jax import config as config_lib
 from scaffolder_jax import loop
+from scaffolder_jax.agent import fuses_actor_steps
 from tests.fake_agent import FakeAgent, FakeAgentConfig, TinyEnv
 
 ENV = TinyEnv()
@@ -171,6 +172,13 @@ def test_imagination_rollouts_per_preset():
              for name, preset in config_lib.METHOD_PRESETS.items()}
     assert cells["scaffolder"] == cells["no_scaff_explore"] == cells["dreamerv3_bc"] == 2
     assert cells["dreamerv3"] == cells["dreamerv3_privileged"] == cells["guided_obs"] == 1
+    # one rollout scan for both actors where both imagine in the scaffolded WM without BC
+    fused = {name for name in config_lib.METHODS
+             if fuses_actor_steps(config_lib.make_agent_config(name, "debug"))}
+    assert fused == {"scaffolder", "no_scaff_critic", "no_scaff_repr"}
+    off = config_lib.apply_overrides(config_lib.make_agent_config("scaffolder", "debug"),
+                                     {"imag_fused": False})
+    assert not fuses_actor_steps(off)
 
 
 def test_rssm_step_debug_records(tmp_path):
@@ -187,7 +195,7 @@ def test_rssm_step_debug_records(tmp_path):
         assert (record["obs_batch"], record["obs_steps"]) == (16, 64)
         assert (record["img_batch"], record["img_steps"]) == (1024, 15)
         for key in ("obs_step", "obs_step_fwdbwd", "obs_pair_step", "obs_pair_step_fwdbwd",
-                    "img_step", "img_step_fwdbwd"):
+                    "img_step", "img_step_fwdbwd", "img_pair_step", "img_pair_step_fwdbwd"):
             assert record[f"{key}_us"] > 0
             flop_per_s = record[f"{key}_gflop"] * 1e9 / (record[f"{key}_us"] * 1e-6)
             assert record[f"{key}_tflops"] == pytest.approx(flop_per_s / 1e12)
@@ -202,12 +210,18 @@ def test_rssm_step_debug_records(tmp_path):
                           + 3 * size.deter * (units + size.deter)
                           + size.deter * units + units * latent) / 1e9
         assert record["img_step_gflop"] == pytest.approx(img, rel=1e-6)
-        assert record["sequential_steps_per_update"] == 64 + 15 * rollouts
-        # two world models batched as one cell: twice the matmul work of one
+        # scaffolder's two rollouts share one scan (agent.fuses_actor_steps): H steps, each
+        # on both rollouts' rows stacked
+        assert record["imag_scans"] == 1
+        assert record["sequential_steps_per_update"] == 64 + 15
+        # two world models batched as one cell, or two rollouts' rows stacked: twice the
+        # matmul work of one
         assert record["obs_pair_step_gflop"] == pytest.approx(2 * record["obs_step_gflop"])
+        assert record["img_pair_step_gflop"] == pytest.approx(2 * record["img_step_gflop"])
         observe = "obs_pair_step_fwdbwd_us" if rollouts == 2 else "obs_step_fwdbwd_us"
+        imagine = "img_pair_step_fwdbwd_us" if rollouts == 2 else "img_step_fwdbwd_us"
         assert record["observe_cells"] == (2 if rollouts == 2 else 1)
-        floor_ms = (64 * record[observe] + 15 * rollouts * record["img_step_fwdbwd_us"]) / 1e3
+        floor_ms = (64 * record[observe] + 15 * record[imagine]) / 1e3
         assert record["floor_update_ms"] == pytest.approx(floor_ms)
         assert record["floor_updates_per_s"] == pytest.approx(1e3 / floor_ms)
     assert records[0]["obs_step_us"] == records[1]["obs_step_us"]  # one timing per size

@@ -87,8 +87,10 @@ def record(tmp_path_factory):
 def test_the_update_profile_names_its_phases(record):
     phases = {(row["phase"], row["direction"]) for row in record["phases"]}
     # every piece of a Scaffolder update ran, and the world models' backward pass with them
+    # (both actors train from one rollout scan by default: agent.fuses_actor_steps)
     for expected in ["world_models/observe", "world_models/encode", "world_models/optimizer",
-                     "actor/imagine", "full_actor/imagine", "critic", "full_critic", "commit"]:
+                     "actors/imagine", "actors/actor_loss", "actors/optimizer", "critic",
+                     "full_critic", "commit"]:
         assert any(path == expected or path.startswith(expected + "/")
                    for path, _ in phases), (expected, sorted(phases))
     assert ("world_models/observe", "backward") in phases
