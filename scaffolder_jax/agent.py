@@ -14,12 +14,15 @@ One update (spec §4.1) is one pure function: world-model step, start states, π
 v⁺ step, v step. If any loss or gradient is non-finite the whole update is discarded (the old
 state is kept, ``skipped`` counts it) and ``metrics["nonfinite"]`` is 1.
 
-Two implementation choices keep the compiled program small (XLA compile time grows with the
+Four implementation choices keep the compiled program small (XLA compile time grows with the
 number of kernels, and so does GPU launch overhead):
 - all randomness of one update (or one acting step) comes from a single uniform draw
   (``dists.uniform_noise``); samplers take that noise instead of PRNG keys;
 - each optimiser works on its parameter group flattened into one vector (``ravel_pytree``), so
-  clip + Adam is a handful of kernels instead of a dozen per leaf; optimiser states are flat.
+  clip + Adam is a handful of kernels instead of a dozen per leaf; optimiser states are flat;
+- the finite check is computed once, behind an optimisation barrier (``_commit``);
+- where π⁺ and π⁻ both imagine in the scaffolded WM, one scan rolls out both
+  (``fuses_actor_steps``).
 
 The update's pieces run under named scopes (``UPDATE_PHASES``), which XLA keeps in every op's
 metadata, so a profile can say which piece each kernel's time belongs to
