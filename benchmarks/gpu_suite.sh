@@ -12,6 +12,7 @@
 # device time left allows one short call only, run train_quick with SIDE_LIMIT set to fit it.
 #   bash benchmarks/gpu_suite.sh train_small    # the small-size targets and host loop, 5 side by side
 #   bash benchmarks/gpu_suite.sh profile        # where the large update's time goes; fused or not
+#   (train_profile: the two in one call, host loop and variants left out, if one call is all)
 #   bash benchmarks/gpu_suite.sh compile_next   # issue 7: large time to first step, 3 settings; dreamerv3
 #   bash benchmarks/gpu_suite.sh compile_warm   # the large run alone: cold, then warm cache
 #   bash benchmarks/gpu_suite.sh compile_parts  # each part's GPU compile, 3 XLA settings
@@ -192,6 +193,15 @@ case "${1:-envs}" in
       "$PROFILE_UNROLL" \
       "$PROFILE_PICK" \
       "$RSSM_LARGE"
+    ;;
+  train_profile)  # one call for both first stages' essentials: train_small with the large
+    # update's profile (scaffolder, then dreamerv3) in the host loop's place
+    together ${SIDE_LIMIT:-540} \
+      "$PICK_SMALL" \
+      "$SEEDS_1" \
+      "$SEEDS_8" \
+      "$DREAMER_1" \
+      "$PROFILE_LARGE"
     ;;
   train_quick)  # train_small without the host loop, for a call cut short by the device time left
     together ${SIDE_LIMIT:-400} \
