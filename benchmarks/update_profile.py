@@ -139,6 +139,22 @@ def kernel_events(profile) -> list[dict]:
     return kernels
 
 
+def sample_events(profile, count: int = 6) -> list[dict]:
+    """The first ``count`` timed events of the device planes (a CPU trace: of its host
+    planes), each with its plane, line and stats as text: what the trace carries, recorded so
+    a profiler format the parser does not know can be read from the record."""
+    device = [p for p in profile.planes if p.name.startswith("/device:")]
+    samples = []
+    for plane in device or [p for p in profile.planes if p.name.startswith("/host:")]:
+        for line in plane.lines:
+            for event in line.events:
+                if event.duration_ns > 0 and len(samples) < count:
+                    samples.append({"plane": plane.name, "line": line.name, "name": event.name,
+                                    "duration_ns": event.duration_ns,
+                                    "stats": {k: str(v)[:200] for k, v in _stats(event).items()}})
+    return samples
+
+
 def busy_ns(kernels: list[dict]) -> float:
     """The length of the union of the kernels' [start, start + duration) intervals."""
     total, end = 0.0, float("-inf")
@@ -153,11 +169,15 @@ def busy_ns(kernels: list[dict]) -> float:
 def attribute(kernels: list[dict], instructions: dict, iters: int, phases=UPDATE_PHASES,
               top: int = 25) -> dict:
     """Sum the kernels' time per update by phase and direction (see module docstring).
-    A kernel whose instruction is not in ``instructions`` (another program's, or a library's
-    helper kernel without an annotation) counts under "unmatched"."""
+    A kernel without an ``hlo_op`` is matched by its name, which XLA's GPU backend derives
+    from its fusion's ("loop_add_fusion_3" for loop_add_fusion.3). One whose instruction is
+    still unknown (another program's, or a library's helper kernel) counts as "unmatched"."""
     per_phase = collections.defaultdict(lambda: {"ns": 0.0, "kernels": 0, "matmul_ns": 0.0})
     per_op = collections.defaultdict(lambda: {"ns": 0.0, "kernels": 0})
+    by_kernel_name = {re.sub(r"[.\-]", "_", name): name for name in instructions}
     for kernel in kernels:
+        if kernel["hlo_op"] not in instructions:
+            kernel = {**kernel, "hlo_op": by_kernel_name.get(kernel["name"], kernel["hlo_op"])}
         info = instructions.get(kernel["hlo_op"] or "")
         if info is None:
             key, matmul = ("unmatched", "-"), False
@@ -214,7 +234,9 @@ def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
         for _ in range(2):  # warm-up: first-run allocations and autotuning stay out of the trace
             states = jax.block_until_ready(run(states))
         states, profile, wall_s = trace(run, states, iters)
-    summary = attribute(kernel_events(profile), instructions, iters, top=top)
+    kernels = kernel_events(profile)
+    summary = attribute(kernels, instructions, iters, top=top)
+    summary["sample_events"] = sample_events(profile)
     return {"env": env_name, "method": method, "size": config.size, "seeds": seeds,
             "precision": precision, "overrides": [f"--{k}={v}" for k, v in overrides],
             "iters": iters, "compile_s": compile_s,

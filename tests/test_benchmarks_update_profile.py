@@ -98,3 +98,6 @@ def test_the_update_profile_names_its_phases(record):
     assert record["kernels"] > 0 and len(record["top"]) == 5
     assert 0 < record["busy_ms"] <= record["wall_ms"] * 1.01
     assert record["hlo_instructions"] > 1000 and record["card"] == "cpu"
+    # raw events kept for an unknown trace format: a CPU trace's are host thunks
+    assert record["sample_events"] and all(e["plane"].startswith("/host:")
+                                           for e in record["sample_events"])
