@@ -2,7 +2,7 @@
 
     python -m benchmarks.compile_parts --env=blind_cube --method=scaffolder --size=large \
         [--train_ratio=16] [--num_envs=256] [--seeds=1] [--parts=env_step,act,update,chunk] \
-        [--configs=...] [--lower_only] [--agent.rssm.hoist_weight_grads=False ...]
+        [--configs=...] [--lower_only] [--dump_hlo=DIR] [--agent.rssm.hoist_weight_grads=False ...]
 
 ``experiments.run`` compiles three programs before its first chunk (``loop.compile_run``:
 prefill, chunk and evaluation, in parallel threads; a new run's initialiser too). Each holds
@@ -65,6 +65,8 @@ def parse(argv):
     parser.add_argument("--configs", default="")
     parser.add_argument("--lower_only", action="store_true",
                         help="lower each part, compile none (compile_s, hlo_instructions: None)")
+    parser.add_argument("--dump_hlo", default=None, metavar="DIR",
+                        help="write each compiled part's optimised HLO text to DIR/<part>.hlo")
     parser.add_argument("--out", default="benchmarks/results")
     args, extra = common.parse_with_dotted(parser, argv)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
@@ -77,17 +79,23 @@ def parse(argv):
     return args, parts, extra
 
 
-def hlo_instructions(compiled) -> int | None:
-    """Instructions in the optimised HLO module (None where the backend gives no text)."""
+def optimised_text(compiled) -> str | None:
+    """The optimised HLO module's text (None where the backend gives none)."""
     try:
-        text = compiled.as_text()
+        return compiled.as_text() or None
     except Exception:  # noqa: BLE001 - some backends have no text form; the count is optional
         return None
+
+
+def hlo_instructions(compiled) -> int | None:
+    """Instructions in the optimised HLO module (None where the backend gives no text)."""
+    text = optimised_text(compiled)
     return len(_INSTRUCTION.findall(text)) if text else None
 
 
-def time_part(lower, compile_too: bool = True) -> dict:
-    """Lower (``lower()`` returns a ``jax.stages.Lowered``), then compile, each timed."""
+def time_part(lower, compile_too: bool = True, dump_to: str | None = None) -> dict:
+    """Lower (``lower()`` returns a ``jax.stages.Lowered``), then compile, each timed;
+    ``dump_to``: a file for the optimised HLO text."""
     start = time.perf_counter()
     lowered = lower()
     lowered_at = time.perf_counter()
@@ -95,6 +103,10 @@ def time_part(lower, compile_too: bool = True) -> dict:
         return {"lower_s": lowered_at - start, "compile_s": None, "hlo_instructions": None}
     compiled = lowered.compile()
     compiled_at = time.perf_counter()
+    if dump_to is not None:
+        os.makedirs(os.path.dirname(dump_to) or ".", exist_ok=True)
+        with open(dump_to, "w") as file:
+            file.write(optimised_text(compiled) or "")
     return {"lower_s": lowered_at - start, "compile_s": compiled_at - lowered_at,
             "hlo_instructions": hlo_instructions(compiled)}
 
@@ -148,8 +160,10 @@ def main(argv=None) -> int:
     lowerings = part_lowerings(setup)
     records = []
     for part in parts:
+        dump_to = os.path.join(args.dump_hlo, f"{part}.hlo") if args.dump_hlo else None
         result = (time_compile_phase(setup) if part == "phase"
-                  else time_part(lowerings[part], compile_too=not args.lower_only))
+                  else time_part(lowerings[part], compile_too=not args.lower_only,
+                                 dump_to=dump_to))
         record = {
             "date": common.utc_date(), "card": common.card_name(),
             "bench": "compile_parts", "env": args.env, "method": args.method,

@@ -40,7 +40,7 @@ def test_instruction_count_counts_every_instruction_line_and_nothing_else():
 
 def test_each_part_gets_one_record_with_its_own_times(tmp_path, capsys):
     argv = ["--env=blind_nav", "--method=dreamerv3", "--configs=debug",
-            "--parts=env_step,act", f"--out={tmp_path}"]
+            "--parts=env_step,act", f"--out={tmp_path}", f"--dump_hlo={tmp_path / 'hlo'}"]
     assert compile_parts.main(argv) == 0
     (path,) = tmp_path.glob("*.jsonl")
     records = [json.loads(line) for line in path.read_text().splitlines()]
@@ -52,6 +52,9 @@ def test_each_part_gets_one_record_with_its_own_times(tmp_path, capsys):
         assert isinstance(record["hlo_instructions"], int) and record["hlo_instructions"] > 0
         assert isinstance(record["xla_flags"], str) and record["card"] == "cpu"
         assert record["num_envs"] == 2   # the debug block's env count
+        # --dump_hlo: the optimised module whose instructions were counted
+        dumped = (tmp_path / "hlo" / f"{record['part']}.hlo").read_text()
+        assert compile_parts.hlo_instructions(_Text(dumped)) == record["hlo_instructions"]
     assert "| blind_nav | dreamerv3 | debug | act |" in capsys.readouterr().out
 
 
