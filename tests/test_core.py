@@ -195,6 +195,23 @@ def test_resets_in_rounds_equal_per_env_resets(num_envs):
     assert int(got[1].is_first[2].sum()) == num_envs      # every env finished at call 2
 
 
+def test_a_reset_round_computes_its_rows_once():
+    """The rows a reset round gathers and scatters are computed once, not copied by XLA into
+    the fusion of every state leaf (AutoResetWrapper's barrier): nonzero's index arithmetic
+    (floor_divide, remainder) appears in at most two of the compiled step's computations."""
+    env = wrap_for_training(CountingEnv(terminate_at=2, episode_length=3), num_envs=17)
+    state = env.reset(KEY)
+    text = jax.jit(env.step).lower(state, jnp.zeros((17, 1))).compile().as_text()
+    leaves = len(jax.tree.leaves(state))
+    computations, current = set(), None
+    for line in text.splitlines():
+        if not line.startswith(" ") and line.rstrip().endswith("{"):
+            current = line.split(" ")[0]
+        elif "jit(remainder)" in line or "jit(floor_divide)" in line:
+            computations.add(current)
+    assert leaves > 10 and 1 <= len(computations) <= 2, (leaves, sorted(computations))
+
+
 class TraceCountingEnv(CountingEnv):
     """Counts how often reset and step are traced (Python runs once per trace)."""
 
