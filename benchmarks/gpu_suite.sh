@@ -203,6 +203,13 @@ case "${1:-envs}" in
       "$DREAMER_1" \
       "$PROFILE_LARGE"
     ;;
+  train_profile_quick)  # train_profile without dreamerv3's small run, for a short call
+    together ${SIDE_LIMIT:-400} \
+      "$PICK_SMALL" \
+      "$SEEDS_1" \
+      "$SEEDS_8" \
+      "$PROFILE_LARGE"
+    ;;
   train_quick)  # train_small without the host loop, for a call cut short by the device time left
     together ${SIDE_LIMIT:-400} \
       "$PICK_SMALL" \
