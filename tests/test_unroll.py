@@ -263,7 +263,7 @@ def test_rssm_step_records_and_table_per_unroll(tmp_path, capsys, monkeypatch):
 
     def fake_measure(config, action_size, embed_size, repeats, unroll=1):
         timed.append((config.size, unroll))
-        return {f"{name}_step_{kind}": 10.0 * unroll for name in ("obs", "obs_pair", "img")
+        return {f"{name}_step_{kind}": 10.0 * unroll for name in ("obs", "obs_pair", "img", "img_pair")
                 for kind in ("us", "fwdbwd_us")}
 
     monkeypatch.setattr(rssm_step, "measure_size", fake_measure)
@@ -288,7 +288,7 @@ def test_rssm_step_times_each_weight_gradient_placement(tmp_path, monkeypatch):
 
     def fake_measure(config, action_size, embed_size, repeats, unroll=1):
         timed.append(config.rssm.hoist_weight_grads)
-        return {f"{name}_step_{kind}": 10.0 for name in ("obs", "obs_pair", "img")
+        return {f"{name}_step_{kind}": 10.0 for name in ("obs", "obs_pair", "img", "img_pair")
                 for kind in ("us", "fwdbwd_us")}
 
     monkeypatch.setattr(rssm_step, "measure_size", fake_measure)
