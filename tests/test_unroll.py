@@ -263,8 +263,8 @@ def test_rssm_step_records_and_table_per_unroll(tmp_path, capsys, monkeypatch):
 
     def fake_measure(config, action_size, embed_size, repeats, unroll=1):
         timed.append((config.size, unroll))
-        return {f"{name}_step_{kind}": 10.0 * unroll for name in ("obs", "obs_pair", "img", "img_pair")
-                for kind in ("us", "fwdbwd_us")}
+        return {f"{name}_step_{kind}": 10.0 * unroll
+                for name in ("obs", "obs_pair", "img", "img_pair") for kind in ("us", "fwdbwd_us")}
 
     monkeypatch.setattr(rssm_step, "measure_size", fake_measure)
     records = rssm_step.main(["--sizes=debug,xsmall", "--unroll=1,4", "--repeats=1",
