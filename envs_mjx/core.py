@@ -522,7 +522,8 @@ class AutoResetWrapper(Wrapper):
             rows = jnp.nonzero(pending, size=size, fill_value=num_envs)[0]
             valid_rows = jnp.minimum(rows, num_envs - 1)   # padding slots read row n-1, write none
             # Computed once: without the barrier XLA copies nonzero's index arithmetic into
-            # the gather or scatter fusion of every state leaf (a tenth of a hand step's HLO).
+            # the gather or scatter fusion of every state leaf (10% of the hand's optimised
+            # step at 16 envs, whose rounds are one env each; 1.5% at 256).
             rows, valid_rows = jax.lax.optimization_barrier((rows, valid_rows))
             fresh = self.env.reset_each(reset_keys[valid_rows])
             fresh = with_kept_info(fresh, _gather(kept, valid_rows), _gather(extra, valid_rows))
