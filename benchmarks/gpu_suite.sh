@@ -210,6 +210,11 @@ case "${1:-envs}" in
       "$SEEDS_8" \
       "$PROFILE_LARGE"
     ;;
+  pick_profile)  # the shortest useful call: the small blind_pick target and the large profile
+    together ${SIDE_LIMIT:-300} \
+      "$PICK_SMALL" \
+      "$PROFILE_LARGE"
+    ;;
   train_quick)  # train_small without the host loop, for a call cut short by the device time left
     together ${SIDE_LIMIT:-400} \
       "$PICK_SMALL" \
