@@ -11,11 +11,12 @@ holds; neither says where the rest of the time goes. This script compiles the up
 ``--iters`` updates with ``jax.profiler`` and reads the trace back (``jax.profiler.ProfileData``,
 no TensorBoard needed). Each device kernel (on CPU: each XLA thunk) is matched to the HLO
 instruction it ran, and through that instruction's ``op_name`` metadata to the update's named
-scopes (``agent.UPDATE_PHASES``: world_models/observe, actor/imagine, critic, ...), forward or
+scopes (``agent.UPDATE_PHASES``: world_models/observe, actors/imagine, critic, ...), forward or
 backward (a ``transpose`` in the name stack is a backward pass). ``--agent.<field>=<value>``
 overrides change the agent's config as experiments.run's do.
 
-Per configuration, one JSON record: ``wall_ms`` (one update, host clock), ``device_ms`` (kernel
+Per configuration, one JSON record: ``wall_ms`` (one traced update, host clock;
+``untraced_ms`` the same without the profiler), ``device_ms`` (kernel
 time per update, summed), ``busy_ms`` (the union of kernel intervals: time the device was doing
 anything), ``kernels`` per update, ``matmul_ms`` (kernels of gemm/convolution instructions),
 ``phases`` (per scope path and direction: ms, kernels, matmul ms) and ``top`` (the ``--top``
@@ -30,6 +31,7 @@ import argparse
 import collections
 import glob
 import re
+import sys
 import tempfile
 import time
 
@@ -233,14 +235,24 @@ def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
     with common.device_turn():
         for _ in range(2):  # warm-up: first-run allocations and autotuning stay out of the trace
             states = jax.block_until_ready(run(states))
-        states, profile, wall_s = trace(run, states, iters)
-    kernels = kernel_events(profile)
-    summary = attribute(kernels, instructions, iters, top=top)
-    summary["sample_events"] = sample_events(profile)
+        start = time.perf_counter()
+        for _ in range(iters):  # the update's time without the profiler's overhead
+            states = jax.block_until_ready(run(states))
+        untraced_s = (time.perf_counter() - start) / iters
+        try:
+            states, profile, wall_s = trace(run, states, iters)
+        except Exception as error:  # noqa: BLE001 - a host without the profiler's libraries
+            print(f"update_profile: no trace ({type(error).__name__}: {error})",
+                  file=sys.stderr, flush=True)
+            profile, wall_s, summary = None, untraced_s, {"profile_error": str(error)[:500]}
+    if profile is not None:
+        kernels = kernel_events(profile)
+        summary = attribute(kernels, instructions, iters, top=top)
+        summary["sample_events"] = sample_events(profile)
     return {"env": env_name, "method": method, "size": config.size, "seeds": seeds,
             "precision": precision, "overrides": [f"--{k}={v}" for k, v in overrides],
             "iters": iters, "compile_s": compile_s,
-            "wall_ms": 1e3 * wall_s, **summary, "hlo_instructions": len(instructions),
+            "wall_ms": 1e3 * wall_s, "untraced_ms": 1e3 * untraced_s, **summary, "hlo_instructions": len(instructions),
             "batch": [config.batch_size, config.batch_length],
             "imag_horizon": config.imag_horizon, "device": jax.devices()[0].device_kind,
             "date": common.utc_date(), "card": common.card_name(),
@@ -249,6 +261,9 @@ def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
 
 def report(record: dict) -> str:
     changed = " ".join(record.get("overrides", []))
+    if "profile_error" in record:
+        return (f"{record['env']} {record['method']} {record['size']} {changed}: wall "
+                f"{record['wall_ms']:.2f} ms an update, no trace: {record['profile_error']}")
     head = (f"{record['env']} {record['method']} {record['size']}, {record['seeds']} seed(s)"
             f"{' ' + changed if changed else ''}: "
             f"wall {record['wall_ms']:.2f} ms, device busy {record['busy_ms']:.2f} ms, "

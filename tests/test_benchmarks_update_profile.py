@@ -75,6 +75,29 @@ def test_an_override_outside_the_agent_config_is_refused():
                              "--run.num_envs=4"])
 
 
+def test_without_a_trace_the_record_keeps_the_update_time(monkeypatch):
+    """A host whose profiler cannot trace still gets the update's own time, and says why."""
+    import types
+
+    def step(state, batch, key, env_step):
+        return state @ state / 64.0, batch
+
+    args = (jnp.eye(64), jnp.zeros(2), jnp.zeros(2), jnp.zeros(()))
+    compiled = jax.jit(step).lower(*args).compile()
+    config = types.SimpleNamespace(size="tiny", batch_size=2, batch_length=3, imag_horizon=4)
+    monkeypatch.setattr(update_profile, "compiled_update",
+                        lambda *a, **k: (None, config, None, compiled, args, 0.5))
+
+    def no_trace(*a, **k):
+        raise RuntimeError("no CUPTI here")
+
+    monkeypatch.setattr(update_profile, "trace", no_trace)
+    record = update_profile.measure("blind_nav", "scaffolder", "tiny", 1, "float32", 3, 5)
+    assert record["profile_error"] == "no CUPTI here" and "phases" not in record
+    assert record["wall_ms"] == record["untraced_ms"] > 0
+    assert "no trace: no CUPTI here" in update_profile.report(record)
+
+
 @pytest.fixture(scope="module")
 def record(tmp_path_factory):
     out = tmp_path_factory.mktemp("profile")
