@@ -7,7 +7,8 @@
 #   bash benchmarks/gpu_suite.sh scaling     # seeds, dreamerv3 vs scaffolder, host loop
 # The plan for the next lent session, in this order (each stands on its own; learn_side and
 # compile_pair ran on 2026-12-14, third session; the sessions of 2026-12-17 and 2026-12-18
-# got no machine).
+# got no machine). The code since then (the finite check's barrier, one rollout scan for both
+# actors) has no GPU number at all: train_small and profile measure it.
 # The small-size stage comes first: it holds four targets with no GPU record at all. If the
 # device time left allows one short call only, run train_quick with SIDE_LIMIT set to fit it.
 #   bash benchmarks/gpu_suite.sh train_small    # the small-size targets and host loop, 5 side by side
