@@ -1,5 +1,6 @@
 """Imagination: plain Dreamer rollouts in one world model, and Nested Latent Imagination (NLI,
-spec §4.2), both as ``lax.scan`` over the horizon.
+spec §4.2), both as ``lax.scan`` over the horizon; ``imagine_nested_and_full`` runs Scaffolder's
+two (π⁻'s NLI, π⁺'s plain rollout in the scaffolded WM) as one scan.
 
 Each returns ``(traj, actor_dist, rewards)``: ``traj`` holds the named state parts, ``action``,
 ``cont`` (c₀ = 1 − is_terminal of the start, then the continue head's mode) and ``weight``, all
