@@ -120,6 +120,15 @@ def _hlo_op(stats: dict) -> str | None:
     return None
 
 
+def _timeline_planes(profile) -> tuple[list, bool]:
+    """(the planes whose events are kernels, whether they are device planes): a GPU (or TPU)
+    trace's "/device:..." planes; a CPU trace has none, and its host planes stand in."""
+    device_planes = [p for p in profile.planes if p.name.startswith("/device:")]
+    if device_planes:
+        return device_planes, True
+    return [p for p in profile.planes if p.name.startswith("/host:")], False
+
+
 def kernel_events(profile) -> list[dict]:
     """Every kernel the trace saw run: {"name", "hlo_op", "start_ns", "duration_ns"}.
 
@@ -127,15 +136,14 @@ def kernel_events(profile) -> list[dict]:
     A CPU trace has none: its XLA thunks are the host events that name an HLO instruction
     (the others are Python, runtime and thread-pool markers). Zero-length markers and events
     that contain others are dropped."""
-    device_planes = [p for p in profile.planes if p.name.startswith("/device:")]
-    planes = device_planes or [p for p in profile.planes if p.name.startswith("/host:")]
+    planes, on_device = _timeline_planes(profile)
     kernels = []
     for plane in planes:
         for line in plane.lines:
             events = [{"name": event.name, "hlo_op": _hlo_op(_stats(event)),
                        "start_ns": event.start_ns, "duration_ns": event.duration_ns}
                       for event in line.events if event.duration_ns > 0]
-            if not device_planes:
+            if not on_device:
                 events = [event for event in events if event["hlo_op"] is not None]
             kernels.extend(_leaves(events))
     return kernels
@@ -145,9 +153,8 @@ def sample_events(profile, count: int = 6) -> list[dict]:
     """The first ``count`` timed events of the device planes (a CPU trace: of its host
     planes), each with its plane, line and stats as text: what the trace carries, recorded so
     a profiler format the parser does not know can be read from the record."""
-    device = [p for p in profile.planes if p.name.startswith("/device:")]
     samples = []
-    for plane in device or [p for p in profile.planes if p.name.startswith("/host:")]:
+    for plane in _timeline_planes(profile)[0]:
         for line in plane.lines:
             for event in line.events:
                 if event.duration_ns > 0 and len(samples) < count:
@@ -252,7 +259,8 @@ def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
     return {"env": env_name, "method": method, "size": config.size, "seeds": seeds,
             "precision": precision, "overrides": [f"--{k}={v}" for k, v in overrides],
             "iters": iters, "compile_s": compile_s,
-            "wall_ms": 1e3 * wall_s, "untraced_ms": 1e3 * untraced_s, **summary, "hlo_instructions": len(instructions),
+            "wall_ms": 1e3 * wall_s, "untraced_ms": 1e3 * untraced_s, **summary,
+            "hlo_instructions": len(instructions),
             "batch": [config.batch_size, config.batch_length],
             "imag_horizon": config.imag_horizon, "device": jax.devices()[0].device_kind,
             "date": common.utc_date(), "card": common.card_name(),

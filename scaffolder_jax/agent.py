@@ -421,8 +421,8 @@ class Agent:
             outs = {}
             with phase("actor_loss"):
                 for name, (traj, dist, rewards) in zip(names, (full, nested)):
-                    critic = self.full_critic if name == "full_actor" else self.critic
-                    values = critic.mean(params[_CRITIC_OF[name]], traj)
+                    critic = _CRITIC_OF[name]
+                    values = getattr(self, critic).mean(params[critic], traj)
                     loss, (returns, retnorm, mets) = actor_loss(
                         getattr(self, name), cfg, traj, dist, rewards, values, retnorms[name])
                     outs[name] = (loss, traj, returns, retnorm, mets)
@@ -444,7 +444,7 @@ class Agent:
 
     def _critic_step(self, name, traj, returns, params, slow, opt, metrics, grads_norms,
                      updates):
-        critic = self.critic if name == "critic" else self.full_critic
+        critic = getattr(self, name)
         with phase(name):
             (loss, mets), grads = jax.value_and_grad(critic_loss, argnums=2, has_aux=True)(
                 critic, self.config, params[name], slow[name], traj, returns)

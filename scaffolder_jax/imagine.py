@@ -47,13 +47,11 @@ def _plain_trajectory(wm: WorldModel, wm_params, states: dict, actions, start_te
 
 def _nested_trajectory(full_wm: WorldModel, full_params, states: dict, full_states: dict,
                        actions, start_terminal, discount: float):
-    """(traj, rewards) of an NLI rollout: both chains' parts; R⁺ and C⁺ read s⁺."""
-    full_feats = rssm_lib.feat(full_states)
-    rewards = full_wm.reward(full_params, full_feats)[1:]
-    traj = {**named_state(states), **named_state(full_states, "full_"), "action": actions}
-    traj["cont"] = _continues(full_wm, full_params, full_feats, start_terminal)
-    traj["weight"] = trajectory_weights(traj["cont"], discount)
-    return traj, rewards
+    """(traj, rewards) of an NLI rollout: the scaffolded chain's trajectory (R⁺ and C⁺ read
+    s⁺) with the target chain's parts added."""
+    traj, rewards = _plain_trajectory(full_wm, full_params, full_states, actions,
+                                      start_terminal, "full_", discount)
+    return {**traj, **named_state(states)}, rewards
 
 
 def _stack_first(first, later):
