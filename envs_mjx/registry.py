@@ -18,6 +18,11 @@ _TASKS: dict[str, tuple[str, str]] = {
     "blind_nav": ("envs_mjx.tasks.blind_nav", "BlindNav"),
     "bumps_2d": ("envs_mjx.tasks.bumps_2d", "Bumps2D"),
     "car_flag": ("envs_mjx.tasks.car_flag", "CarFlag"),
+    # probes with known answers (learning tests)
+    "probe_constant": ("envs_mjx.tasks.probes", "ProbeConstant"),
+    "probe_sign": ("envs_mjx.tasks.probes", "ProbeSign"),
+    "probe_cue": ("envs_mjx.tasks.probes", "ProbeCue"),
+    "probe_privileged_cue": ("envs_mjx.tasks.probes", "ProbePrivilegedCue"),
     "blind_cube": ("envs_mjx.tasks.blind_cube", "BlindCube"),
     "blind_pen": ("envs_mjx.tasks.blind_pen", "BlindPen"),
     "blind_pick": ("envs_mjx.tasks.blind_pick", "BlindPick"),

@@ -247,6 +247,7 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
         tree = apply_dotted(tree, "agent.budget", tree.run.steps)
     try:
         agent_config_lib.validate_method(tree.agent.method)
+        agent_config_lib.validate_td_probe(tree.agent)
     except ValueError as error:
         raise UsageError(str(error)) from None
     return tree
@@ -273,6 +274,21 @@ def _flatten(tree: dict, prefix: str = "") -> dict:
     return flat
 
 
+def field_default(experiment: Experiment, dotted: str):
+    """The declared default of the config field at ``dotted`` (None where it has none). A field
+    added after a run began is missing from its config.yaml and ran as this default."""
+    *groups, name = dotted.split(".")
+    node = experiment
+    for group in groups:
+        node = getattr(node, group, None)
+    if not dataclasses.is_dataclass(node):
+        return None
+    for field in dataclasses.fields(node):
+        if field.name == name and field.default is not dataclasses.MISSING:
+            return to_plain(field.default)
+    return None
+
+
 def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
     """A logdir with checkpoints may only be resumed with the same config (up to
     ``RESUMABLE_CHANGES``)."""
@@ -282,7 +298,8 @@ def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
     old = _flatten(yaml.safe_load(path.read_text()) or {})
     new = _flatten(to_plain(experiment))
     changed = sorted(k for k in set(old) | set(new)
-                     if old.get(k) != new.get(k) and k not in RESUMABLE_CHANGES)
+                     if old.get(k, field_default(experiment, k)) != new.get(k)
+                     and k not in RESUMABLE_CHANGES)
     if changed:
         details = "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed[:10])
         raise UsageError(f"{logdir} holds a run with a different config ({details}); resume "
@@ -386,16 +403,17 @@ def compile_cache_dir(flag: str | None, environ, already_set: str | None) -> pat
     return pathlib.Path(flag if flag else pathlib.Path(root) / "xla").expanduser()
 
 
-def main(argv: list[str] | None = None) -> int:
+def prepare(experiment: Experiment, argv: list[str]):
+    """Everything before training: the compilation cache (``--compile_cache`` in ``argv``), the
+    resume check, the setup, ``<logdir>/config.yaml``. Returns the setup, or None after
+    printing the error where the input is bad (exit code 2). Other commands that train the one
+    way (experiments/td_lambda.py) start here too."""
     import os
 
     import jax
 
     from scaffolder_jax import distributed
 
-    distributed.initialize()  # several hosts: join them before anything touches a device
-    argv = sys.argv[1:] if argv is None else argv
-    experiment = parse_args(argv)
     cache = compile_cache_dir(build_parser().parse_known_args(argv)[0].compile_cache, os.environ,
                               jax.config.jax_compilation_cache_dir)
     if cache is not None:
@@ -406,14 +424,26 @@ def main(argv: list[str] | None = None) -> int:
         setup = build(experiment)
     except (UsageError, distributed.DeviceLayoutError) as error:
         print(f"error: {error}", file=sys.stderr)
-        return 2
+        return None
     if distributed.is_main_process():
         logdir.mkdir(parents=True, exist_ok=True)
         (logdir / "config.yaml").write_text(yaml.safe_dump(to_plain(experiment),
                                                            sort_keys=False))
+    return setup
+
+
+def main(argv: list[str] | None = None) -> int:
+    from scaffolder_jax import distributed
+
+    distributed.initialize()  # several hosts: join them before anything touches a device
+    argv = sys.argv[1:] if argv is None else argv
+    experiment = parse_args(argv)
+    setup = prepare(experiment, argv)
+    if setup is None:
+        return 2
     from scaffolder_jax import loop
 
-    loop.train(setup, logdir)
+    loop.train(setup, pathlib.Path(experiment.logdir))
     return 0
 
 

@@ -9,6 +9,9 @@ The preset's switches (config.MethodConfig) decide which networks exist:
   (``actor``) with critic v (``critic``) trained by NLI or in the target WM; π⁺
   (``full_actor``) with v⁺ (``full_critic``) trained in the scaffolded WM, unless
   ``full_policy_rollout_every == 0``.
+- ``td_probe`` (analysis only, NLI presets): ``probe_critic``, a critic on s⁻ alone trained on
+  π⁻'s rollouts in the target WM with R⁻ and C⁻, DreamerV3's way; nothing else reads it
+  (scaffolder_jax/td_lambda.py compares its λ-return with NLI's).
 
 One update (spec §4.1) is one pure function: world-model step, start states, π⁺ step, π⁻ step,
 v⁺ step, v step. If any loss or gradient is non-finite the whole update is discarded (the old
@@ -40,9 +43,9 @@ from jax.flatten_util import ravel_pytree
 from envs_mjx.core import ActionSpec, ObsSpec
 from scaffolder_jax import dists, rssm as rssm_lib
 from scaffolder_jax.behavior import (FULL_STATE, TARGET_STATE, Actor, Critic, actor_loss, bc_loss,
-                                     critic_loss, input_size, named_state, slow_update,
-                                     state_input)
-from scaffolder_jax.config import AgentConfig, OptConfig, validate_method
+                                     critic_loss, input_size, lambda_returns, named_state,
+                                     slow_update, state_input)
+from scaffolder_jax.config import AgentConfig, OptConfig, validate_method, validate_td_probe
 from scaffolder_jax.imagine import (imagine, imagine_nested, imagine_nested_and_full,
                                     imagine_noise_shapes, nested_noise_shapes)
 from scaffolder_jax.world_model import WorldModel, compute_dtype, select_keys
@@ -53,10 +56,19 @@ sg = jax.lax.stop_gradient
 # The named scopes of one update, outermost first where they nest: the world-model step
 # (encode, observe, the heads' losses, their optimiser steps), each actor step (imagine, then
 # the critic's values and the actor loss; "actors" where both share one rollout scan), each
-# critic step, and the final commit.
+# critic step (the probe critic's with its own rollout, ``td_probe``), and the final commit.
 UPDATE_PHASES = ("world_models", "encode", "observe", "wm_losses", "full_wm_losses",
                  "actor", "full_actor", "actors", "imagine", "actor_loss", "critic",
-                 "full_critic", "optimizer", "commit")
+                 "full_critic", "probe_critic", "optimizer", "commit")
+
+# Folded into the update key for the probe critic's rollout noise (``td_probe``). A key of its
+# own, not a new name in the update's one draw, because every other network must train exactly
+# as without the probe: a longer draw keeps the numbers of a shorter one only under
+# jax_threefry_partitionable (the default); without it every number changes.
+PROBE_NOISE_TAG = 0x7D1A
+# Folded into the init key for the probe critic's initial parameters, for the same reason: the
+# other networks' keys come from one split that must not change.
+PROBE_INIT_TAG = 0x7D1B
 
 
 def phase(name: str):
@@ -68,8 +80,8 @@ def phase(name: str):
 
 @struct.dataclass
 class TrainState:
-    params: dict          # wm, [full_wm], actor, critic, [full_actor, full_critic]
-    slow: dict            # slow critics: critic, [full_critic]
+    params: dict          # wm, [full_wm], actor, critic, [full_actor, full_critic], [probe_critic]
+    slow: dict            # slow critics: critic, [full_critic], [probe_critic]
     opt: dict             # optax states: model, [full_model], actor, critic, [full_*]
     retnorm: dict         # return normalisers: actor, [full_actor]
     updates: jax.Array    # int32: applied updates
@@ -108,6 +120,7 @@ def _prefixed(metrics: dict, prefix: str) -> dict:
 class Agent:
     def __init__(self, config: AgentConfig, obs_spec: ObsSpec, action_spec: ActionSpec):
         validate_method(config.method)
+        validate_td_probe(config)
         self.config, self.obs_spec, self.action_spec = config, obs_spec, action_spec
         method = self.method = config.method
         dtype = compute_dtype(config.precision)
@@ -132,6 +145,7 @@ class Agent:
         if self.has_explore_policy:
             self.full_actor = Actor(config.actor, action_spec, FULL_STATE, dtype)
             self.full_critic = Critic(config.critic, FULL_STATE, dtype)
+        self.probe_critic = Critic(config.critic, TARGET_STATE, dtype) if config.td_probe else None
         self.model_opt = make_optimizer(config.model_opt)
         self.actor_opt = make_optimizer(config.actor_opt)
         self.critic_opt = make_optimizer(config.critic_opt)
@@ -163,9 +177,12 @@ class Agent:
             full_feat = input_size(self.config, FULL_STATE)
             params["full_actor"] = self.full_actor.init(keys[4], full_feat)
             params["full_critic"] = self.full_critic.init(keys[5], full_feat)
+        if self.probe_critic is not None:
+            params["probe_critic"] = self.probe_critic.init(jax.random.fold_in(
+                key, PROBE_INIT_TAG), feat)
         opt = {name: self._optimizer(name).init(ravel_pytree(value)[0])
                for name, value in self._opt_groups(params).items()}
-        critics = [n for n in ("critic", "full_critic") if n in params]
+        critics = [n for n in CRITICS if n in params]
         actors = [n for n in ("actor", "full_actor") if n in params]
         return TrainState(params=params, slow={n: params[n] for n in critics}, opt=opt,
                           retnorm={n: dists.retnorm_init() for n in actors},
@@ -180,7 +197,7 @@ class Agent:
             groups["model"] = {"wm": params["wm"]}
             if self.dual:
                 groups["full_model"] = {"full_wm": params["full_wm"]}
-        for name in ("actor", "critic", "full_actor", "full_critic"):
+        for name in ("actor", "critic", "full_actor", "full_critic", "probe_critic"):
             if name in params:
                 groups[name] = params[name]
         return groups
@@ -261,6 +278,26 @@ class Agent:
         action = sg(action).astype(f32)
         carry["state"], carry["action"] = state, action
         return carry, action
+
+    def values(self, train_state: TrainState, carry: dict) -> dict:
+        """Each critic's value of the states an acting step left in ``carry`` (``act``'s
+        output): "critic" (π⁻'s, on its configured inputs: s⁻, or s⁻ and s⁺ for Scaffolder),
+        where π⁺ exists "full_critic" (on s⁺), and with ``td_probe`` "probe_critic" (on s⁻).
+        For analyses and tests: how well the critics know the value of real states."""
+        parts = named_state(carry["state"])
+        if "full_state" in carry:
+            parts.update(named_state(carry["full_state"], "full_"))
+        values = {}
+        for name in CRITICS:
+            critic = getattr(self, name)
+            if critic is None:
+                continue
+            missing = [part for part in critic.inputs if part not in parts]
+            if missing:
+                raise ValueError(f"{name} reads {missing}, which acting does not compute for "
+                                 f"method {self.method.name!r} (no π⁺, so no s⁺ while acting)")
+            values[name] = critic.mean(train_state.params[name], parts)
+        return values
 
     # ---- update ------------------------------------------------------------------------------
 
@@ -360,6 +397,10 @@ class Agent:
                                                  ts.retnorm["actor"], noise["imag"])
             trajs["critic"], retnorm["actor"] = self._actor_step("actor", loss_fn, params, opt,
                                                                  metrics, grads_norms)
+        if self.probe_critic is not None:
+            # π⁻ as it generated the other critics' trajectories: before its update.
+            trajs["probe_critic"] = self._probe_trajectory(params, ts.params["actor"], starts,
+                                                           terminal, key, metrics)
         slow = dict(ts.slow)
         for name, (traj, returns) in trajs.items():
             self._critic_step(name, traj, returns, params, slow, opt, metrics, grads_norms,
@@ -456,6 +497,24 @@ class Agent:
         metrics[f"loss/{name}"] = loss
         metrics.update(_prefixed(mets, f"{name}/"))
 
+    def _probe_trajectory(self, params, actor_params, starts, terminal, key, metrics):
+        """``td_probe``: π⁻ rolled out in the target WM from the target posteriors, with R⁻,
+        C⁻ and the probe critic's own values (DreamerV3's imagination) → (traj, λ-returns).
+        Its noise comes from a key of its own (``PROBE_NOISE_TAG``)."""
+        cfg, horizon = self.config, self.config.imag_horizon
+        noise = dists.uniform_noise(jax.random.fold_in(key, PROBE_NOISE_TAG),
+                                    imagine_noise_shapes(self.wm, terminal.shape[0], horizon))
+        with phase("probe_critic"), phase("imagine"):
+            traj, _, rewards = imagine(self.wm, params["wm"], self.actor, actor_params,
+                                       starts["post"], terminal, horizon, noise, "",
+                                       cfg.discount)
+        traj = jax.tree.map(sg, traj)
+        values = self.probe_critic.mean(params["probe_critic"], traj)
+        returns = sg(lambda_returns(sg(rewards), values, traj["cont"], cfg.discount,
+                                    cfg.return_lambda, unroll=horizon))
+        metrics["probe_critic/return_mean"] = returns.mean()
+        return traj, returns
+
     def _full_actor_loss(self, actor_params, params, starts, terminal, retnorm, noise):
         """π⁺: standard imagination in the scaffolded WM with R⁺, C⁺, v⁺ (spec §4.3)."""
         cfg = self.config
@@ -521,6 +580,7 @@ class Agent:
 
 
 _CRITIC_OF = {"actor": "critic", "full_actor": "full_critic"}
+CRITICS = ("critic", "full_critic", "probe_critic")  # those that exist carry slow copies
 
 
 def _record_actor(name: str, loss, mets: dict, metrics: dict) -> None:

@@ -306,6 +306,10 @@ TASK_SETTINGS: dict[str, TaskSettings] = {
     "blind_nav": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
     "bumps_2d": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
     "car_flag": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
+    # Probes (envs_mjx/tasks/probes.py): debug size, a short horizon (γ = 0.9) so that the
+    # constant probe's value shows the discount, many evaluation episodes for success rates.
+    **{name: TaskSettings("debug", 32, 5_000, horizon=10, eval_every=1_000, eval_episodes=64)
+       for name in ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue")},
 }
 
 
@@ -352,6 +356,11 @@ class AgentConfig:
     # Observation keys no encoder or decoder ever reads (RMA+'s simulator state, spec tasks §1);
     # keys starting with "log_" are always ignored as well.
     ignore_keys: tuple = ("sim_state",)
+    # Analysis only (the TD(λ) study, scaffolder_jax/td_lambda.py): also train a critic on s⁻
+    # alone in the target WM (``probe_critic``), the way DreamerV3 would, so that its λ-return
+    # can be compared with NLI's. Nothing else reads it: every other parameter trains exactly
+    # as without it. Needs a dual preset whose π⁻ trains by NLI (validate_td_probe).
+    td_probe: bool = False
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
         validate_unroll("imag_unroll", self.imag_unroll)
@@ -359,6 +368,18 @@ class AgentConfig:
     @property
     def discount(self) -> float:
         return 1.0 - 1.0 / self.horizon
+
+
+def validate_td_probe(config: AgentConfig) -> None:
+    """``td_probe`` compares NLI's λ-return with a target-WM one, so it needs NLI: a dual preset
+    with ``train_policy_in_full_wm``. Elsewhere π⁻'s own critic already is a target-WM critic."""
+    method = config.method
+    if config.td_probe and not (method.arch == "dual" and method.train_policy_in_full_wm):
+        raise ValueError(
+            f"invalid agent config: td_probe needs a method whose π⁻ trains by Nested Latent "
+            f"Imagination (arch='dual', train_policy_in_full_wm=True, e.g. scaffolder); "
+            f"{method.name!r} has arch={method.arch!r}, train_policy_in_full_wm="
+            f"{method.train_policy_in_full_wm}, so its critic already is a target-WM critic")
 
 
 def apply_size(config: AgentConfig, size: str) -> AgentConfig:
@@ -429,6 +450,7 @@ def apply_overrides(config, overrides: dict[str, Any]):
         config = _replace_dotted(config, dotted.split("."), value, dotted)
     if isinstance(config, AgentConfig):
         validate_method(config.method)
+        validate_td_probe(config)
     return config
 
 

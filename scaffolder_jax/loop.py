@@ -47,7 +47,7 @@ import functools
 import math
 import pathlib
 import time
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -878,9 +878,14 @@ def process_logdir(logdir: pathlib.Path) -> pathlib.Path:
     return logdir / f"process_{jax.process_index()}"
 
 
-def train(setup: Setup, logdir, logger=None) -> RunState | None:
+def train(setup: Setup, logdir, logger=None,
+          after_evaluation: Callable[[RunState, int], None] | None = None) -> RunState | None:
     """Run (or resume) training until ``run.steps`` env steps; returns the final run state
     (None when the logdir already holds a complete run: nothing is compiled then).
+
+    ``after_evaluation(state, env_step)``, where given, runs right after every evaluation (the
+    initial and the final one included), before training goes on: analyses at the evaluation
+    points (experiments/td_lambda.py). The state is donated to the next chunk once it returns.
 
     Rerunning with the same logdir resumes from the newest checkpoint in ``logdir/checkpoints``.
     Chunks end early where they would pass an evaluation point or the budget, so evaluations
@@ -898,10 +903,16 @@ def train(setup: Setup, logdir, logger=None) -> RunState | None:
         return None
     own_logger, logger = logger is None, logger or Logger(process_logdir(logdir), run.seeds)
     compiled, state = _prepare(setup, checkpointer, logger)
+
+    def evaluate(state: RunState, step: int) -> None:
+        run_evaluation(setup, compiled, state, logger)
+        if after_evaluation is not None:
+            after_evaluation(state, step)
+
     counters = host_counters(state)
     step = evaluated_at = int(counters["env_steps"][0])
     if step == 0 and run.eval_initial:
-        run_evaluation(setup, compiled, state, logger)
+        evaluate(state, step)
     if counters["prefill_steps"][0] == 0:
         state = compiled.prefill(state)
         step = int(host_counters(state)["env_steps"][0])
@@ -914,13 +925,13 @@ def train(setup: Setup, logdir, logger=None) -> RunState | None:
         state, counters = _train_chunk(setup, compiled, state, num_iters, logger)
         step = int(counters["env_steps"][0])
         if step >= next_eval:
-            run_evaluation(setup, compiled, state, logger)
+            evaluate(state, step)
             evaluated_at, next_eval = step, (step // run.eval_every + 1) * run.eval_every
         if time.monotonic() - last_save >= run.save_every:
             checkpointer.save(step, state)
             last_save = time.monotonic()
     if evaluated_at != step:
-        run_evaluation(setup, compiled, state, logger)
+        evaluate(state, step)
     if checkpointer.latest_step() != step:
         checkpointer.save(step, state)
     logger.flush()

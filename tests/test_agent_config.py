@@ -16,10 +16,11 @@ SPEC = ObsSpec.from_keys(obs=vector(3, "target"), flag=vector(2, "privileged"),
 TASK_IDS = ("blind_pick blind_locomotion blind_deaf_piano blind_pen blind_cube noisy_monkey "
             "wrist_pick_place occluded_pick_place visual_pen visual_cube blind_nav bumps_2d "
             "car_flag").split()
+PROBE_IDS = ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue")
 
 
 def test_task_settings_cover_every_task_with_the_spec_values():
-    assert set(TASK_SETTINGS) == set(TASK_IDS)
+    assert set(TASK_SETTINGS) == set(TASK_IDS) | set(PROBE_IDS)
     for task in TASK_IDS:
         s = TASK_SETTINGS[task]
         assert (s.batch_size, s.batch_length, s.imag_horizon, s.eval_episodes) == (16, 64, 15, 15)

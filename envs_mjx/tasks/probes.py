@@ -1,0 +1,211 @@
+"""Probe tasks: tiny pure-JAX problems whose values and best actions are known in closed form.
+
+They exist to check that a learner learns (``tests/test_learning.py``), one ingredient at a
+time, in the spirit of the classic RL debugging probes: a critic that cannot fit a constant
+return, or an actor that cannot follow a visible cue, shows up here within a few thousand
+updates, long before a real task would say anything. Every probe is also a registered env, so
+``python -m experiments.run --env=probe_cue --configs=debug`` trains on it like on any task.
+
+Each probe's analytic answer is a function of its config and the discount γ:
+
+- ``probe_constant``: reward 1 on every one of ``episode_length`` steps, then the episode
+  terminates. The target stream shows the fraction of the episode left (so the end can be
+  predicted), the privileged stream a random bit that changes nothing (a value must not depend
+  on it). Value of the first state: Σ_{k<T} γ^k = (1 − γ^T) / (1 − γ).
+- ``probe_sign``: one step. The target stream shows a random bit b; the reward is +1 if b = 1,
+  else −1, whatever the action. Value of the first state: +1 or −1 by the bit.
+- ``probe_cue``: one step, ``num_actions`` actions. The target stream shows the rewarded action
+  one-hot; that action gives reward 1, every other 0. The best policy's success rate is 1; a
+  uniform policy's is 1 / ``num_actions``.
+- ``probe_privileged_cue``: one step, two actions. The rewarded action a* is a bit p shown only in
+  the privileged stream (the target stream is a constant). Reward: [a = a*] + p, so a policy that
+  sees p succeeds always (return 2 for p = 1, 1 for p = 0), while for a policy blind to p both
+  actions are worth 1 on average and its success rate is 1/2. For a blind policy choosing action
+  1 with probability q, the value given p is 1 + q (p = 1) and 1 − q (p = 0), and 1 on average
+  over p: a critic that reads the privileged state should learn the first two, a critic on the
+  target state alone the average.
+
+The score of every probe is the episode's success (``probe_cue``, ``probe_privileged_cue``: the
+rewarded action was taken) or its return (the other two).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs_mjx.core import ActionSpec, Env, EnvState, ObsSpec, initial_state, next_state, vector
+
+
+@struct.dataclass
+class ProbePhysics:
+    step: jax.Array  # int32 (): steps taken in this episode
+    cue: jax.Array  # int32 (): the probe's random draw (bit or rewarded action), fixed per episode
+
+
+def _sim_state(physics: ProbePhysics) -> jax.Array:
+    """RMA+'s simulator state: the step and the episode's draw."""
+    return jnp.stack([physics.step, physics.cue]).astype(jnp.float32)
+
+
+class _Probe(Env):
+    """What every probe shares: a per-episode draw ``cue`` and an episode that ends by
+    termination after ``episode_length`` steps (1 unless a probe says otherwise)."""
+
+    num_cues: int = 2
+
+    def _observe(self, physics: ProbePhysics) -> dict:
+        raise NotImplementedError
+
+    def _reward(self, physics: ProbePhysics, action_index: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+    def _success(self, physics: ProbePhysics, action_index: jax.Array) -> jax.Array:
+        del physics, action_index
+        return jnp.zeros((), jnp.float32)
+
+    def reset_to(self, cue) -> EnvState:
+        physics = ProbePhysics(step=jnp.zeros((), jnp.int32), cue=jnp.asarray(cue, jnp.int32))
+        return initial_state(physics, self._observe(physics),
+                             info={"sim_state": _sim_state(physics)}, metrics={"success": 0.0})
+
+    def _reset(self, key):
+        return self.reset_to(jax.random.randint(key, (), 0, self.num_cues))
+
+    def _step(self, state, action):
+        physics = state.physics
+        action_index = jnp.argmax(action)
+        reward = self._reward(physics, action_index)
+        success = self._success(physics, action_index)
+        physics = physics.replace(step=physics.step + 1)
+        return next_state(state, physics, self._observe(physics), reward=reward,
+                          terminated=physics.step >= self.episode_length,
+                          info={"sim_state": _sim_state(physics)},
+                          metrics={"success": success})
+
+
+class ProbeConstant(_Probe):
+    """Reward 1 on each of ``episode_length`` steps, then termination."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        episode_length: int = 5
+
+    def __init__(self, config: "ProbeConstant.Config"):
+        if config.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {config.episode_length}")
+        self.config = config
+        self.episode_length = config.episode_length
+        self.obs_spec = ObsSpec.from_keys(time_left=vector(1, "target"),
+                                          distractor=vector(1, "privileged"))
+        self.action_spec = ActionSpec(size=2, discrete=True)
+
+    def _observe(self, physics):
+        left = 1.0 - physics.step.astype(jnp.float32) / self.episode_length
+        return {"target": {"time_left": left[None]},
+                "privileged": {"distractor": physics.cue.astype(jnp.float32)[None]}}
+
+    def _reward(self, physics, action_index):
+        return jnp.ones((), jnp.float32)
+
+    def value(self, discount: float) -> float:
+        """The first state's value: Σ_{k<T} γ^k."""
+        return (1.0 - discount ** self.episode_length) / (1.0 - discount)
+
+
+class ProbeSign(_Probe):
+    """One step; reward +1 or −1 by a bit the target stream shows."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        pass
+
+    episode_length = 1
+
+    def __init__(self, config: "ProbeSign.Config"):
+        self.config = config
+        self.obs_spec = ObsSpec.from_keys(bit=vector(1, "target"),
+                                          constant=vector(1, "privileged"))
+        self.action_spec = ActionSpec(size=2, discrete=True)
+
+    def _observe(self, physics):
+        return {"target": {"bit": physics.cue.astype(jnp.float32)[None]},
+                "privileged": {"constant": jnp.ones((1,), jnp.float32)}}
+
+    def _reward(self, physics, action_index):
+        return 2.0 * physics.cue.astype(jnp.float32) - 1.0
+
+    @staticmethod
+    def value(bit: int) -> float:
+        """The first state's value for the shown bit."""
+        return 1.0 if bit else -1.0
+
+
+class ProbeCue(_Probe):
+    """One step; the target stream shows which of ``num_actions`` actions is rewarded."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        num_actions: int = 4
+
+    episode_length = 1
+
+    def __init__(self, config: "ProbeCue.Config"):
+        if config.num_actions < 2:
+            raise ValueError(f"num_actions must be >= 2, got {config.num_actions}")
+        self.config = config
+        self.num_cues = config.num_actions
+        self.obs_spec = ObsSpec.from_keys(cue=vector(config.num_actions, "target"),
+                                          constant=vector(1, "privileged"))
+        self.action_spec = ActionSpec(size=config.num_actions, discrete=True)
+
+    def _observe(self, physics):
+        return {"target": {"cue": jax.nn.one_hot(physics.cue, self.num_cues)},
+                "privileged": {"constant": jnp.ones((1,), jnp.float32)}}
+
+    def _reward(self, physics, action_index):
+        return (action_index == physics.cue).astype(jnp.float32)
+
+    def _success(self, physics, action_index):
+        return (action_index == physics.cue).astype(jnp.float32)
+
+    def score(self, episode):
+        return episode["sum"]["success"]
+
+
+class ProbePrivilegedCue(_Probe):
+    """One step, two actions; the rewarded one is a bit only the privileged stream shows."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        pass
+
+    episode_length = 1
+
+    def __init__(self, config: "ProbePrivilegedCue.Config"):
+        self.config = config
+        self.obs_spec = ObsSpec.from_keys(constant=vector(1, "target"),
+                                          bit=vector(1, "privileged"))
+        self.action_spec = ActionSpec(size=2, discrete=True)
+
+    def _observe(self, physics):
+        return {"target": {"constant": jnp.ones((1,), jnp.float32)},
+                "privileged": {"bit": physics.cue.astype(jnp.float32)[None]}}
+
+    def _reward(self, physics, action_index):
+        return (action_index == physics.cue).astype(jnp.float32) + physics.cue
+
+    def _success(self, physics, action_index):
+        return (action_index == physics.cue).astype(jnp.float32)
+
+    def score(self, episode):
+        return episode["sum"]["success"]
+
+    @staticmethod
+    def blind_value(bit: int, prob_action_one: float) -> float:
+        """The first state's value given the bit, for a policy blind to it that picks action 1
+        with probability ``prob_action_one``."""
+        return 1.0 + prob_action_one if bit else 1.0 - prob_action_one

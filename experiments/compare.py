@@ -1,0 +1,421 @@
+"""Train several methods on one task and compare their target-policy scores.
+
+    python -m experiments.compare --env=blind_nav --methods=scaffolder,dreamerv3,\\
+        dreamerv3_privileged --seeds=4 [--steps=80000] [--out=DIR] [--plot_only] [FLAGS ...]
+
+For each method in ``--methods`` this runs ``python -m experiments.run --env=ENV --method=M
+--seeds=N --logdir=DIR/runs/M [--steps=S] FLAGS ...`` in a subprocess, one method after the
+other, and streams its output prefixed with ``[M]``. Every other flag (``--configs=debug``,
+``--eval_every=5000``, ``--size=debug``, ``--run.eval_episodes=32``, ``--task.grid_size=5``, ...)
+is passed to each of those runs unchanged. ``DIR`` defaults to ``experiments/results/ENV``.
+
+Rerunning the same command resumes: each run continues from its newest checkpoint, and a run that
+has finished returns at once. A method whose run fails is reported and the others still run; the
+command then exits with 1. A usage error of a run (exit code 2) stops everything.
+
+Afterwards (or at once with ``--plot_only``, which trains nothing) it summarises every run folder
+under ``DIR/runs`` that has a ``scores.jsonl`` (with ``--plot_only``, ``--methods`` may pick
+some of them):
+
+- ``DIR/curves.png``: target-policy score against env steps, one line per method: the median over
+  seeds, shaded ± the standard error over seeds; only steps that every seed of a run reached.
+- ``DIR/summary.json`` and ``DIR/summary.md``: per method the final score, at the last evaluation
+  step that every seed reached: mean, standard error (std with ddof=1 / sqrt(n)), median over the
+  seeds' mean episode scores, the seed and episode counts behind it; the normalised score
+  (score - dreamerv3) / (dreamerv3_privileged - dreamerv3) where both of those runs exist; whether
+  the mean ± SE interval overlaps dreamerv3's; each run's model size and env-step budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import shlex
+import statistics
+import subprocess
+import sys
+from collections.abc import Callable
+
+import yaml
+
+from envs_mjx import registry
+from experiments.summarize import read_jsonl, scores_by_step
+from scaffolder_jax import config as agent_config_lib
+
+LOW, HIGH = "dreamerv3", "dreamerv3_privileged"  # the normalisation's 0 and 1
+POLICY = "target"  # the policy a method deploys, so the one compared
+# mujoco.mjx reports its optional warp backend on import in every child; that is no progress.
+NOISE = ("warp",)
+# experiments.run flags that this command sets itself for each method (--env, --seeds and --steps
+# are its own flags, so they never reach the passthrough).
+RESERVED = ("--method", "--logdir")
+
+
+class UsageError(Exception):
+    """Bad command-line input: one ``error:`` line and exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse would print the usage and exit from inside main
+        raise UsageError(message)
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    name: str
+    logdir: pathlib.Path
+    config: dict
+    seeds: tuple[int, ...]
+    scores: dict[int, dict[int, float]]   # step -> seed -> mean episode score
+    episodes: dict[int, dict[int, int]]   # step -> seed -> episodes behind that score
+
+
+# --------------------------------------------------------------------------------------------
+# Reading runs
+# --------------------------------------------------------------------------------------------
+
+
+def episodes_by_step(records: list[dict], policy: str,
+                     default: int | None) -> dict[int, dict[int, int]]:
+    """step -> seed -> number of evaluation episodes, the last record of a step winning as in
+    ``scores_by_step``; ``default`` (the config's ``run.eval_episodes``) where a record lacks
+    ``episode_scores``."""
+    table: dict[int, dict[int, int]] = {}
+    for record in records:
+        if record["policy"] == policy:
+            count = len(record["episode_scores"]) if "episode_scores" in record else default
+            table.setdefault(int(record["step"]), {})[int(record["seed"])] = count
+    return table
+
+
+def read_run(logdir: pathlib.Path) -> Run | None:
+    """One ``experiments.run`` folder, or None where it has no ``scores.jsonl`` yet."""
+    scores_path = logdir / "scores.jsonl"
+    if not scores_path.exists():
+        return None
+    config_path = logdir / "config.yaml"
+    config = (yaml.safe_load(config_path.read_text()) or {}) if config_path.exists() else {}
+    run_config = config.get("run") or {}
+    records = read_jsonl(scores_path)
+    scores = scores_by_step(records, POLICY)
+    # The config names every seed, including one that never got evaluated; without it only the
+    # seeds seen can count.
+    seeds = run_config.get("seeds") or sorted({s for per_seed in scores.values() for s in per_seed})
+    return Run(name=logdir.name, logdir=logdir, config=config,
+               seeds=tuple(int(s) for s in seeds), scores=scores,
+               episodes=episodes_by_step(records, POLICY, run_config.get("eval_episodes")))
+
+
+def method_order(name: str) -> tuple[int, str]:
+    methods = agent_config_lib.METHODS
+    return (methods.index(name) if name in methods else len(methods), name)
+
+
+def read_runs(runs_dir: pathlib.Path) -> list[Run]:
+    """Every run under ``runs_dir`` that has scores, in ``config.METHODS`` order."""
+    if not runs_dir.is_dir():
+        return []
+    folders = sorted((p for p in runs_dir.iterdir() if p.is_dir()),
+                     key=lambda p: method_order(p.name))
+    return [run for run in map(read_run, folders) if run is not None]
+
+
+# --------------------------------------------------------------------------------------------
+# Statistics
+# --------------------------------------------------------------------------------------------
+
+
+def complete_steps(run: Run) -> list[int]:
+    """Evaluation steps that every seed of the run reached: a step some seeds have not reached
+    yet would mix seeds and bias the statistic towards the faster ones."""
+    return sorted(step for step, per_seed in run.scores.items()
+                  if set(run.seeds) <= set(per_seed))
+
+
+def standard_error(values: list[float]) -> float:
+    """Standard error of the mean over seeds (ddof=1); 0 for a single seed."""
+    if len(values) < 2:
+        return 0.0
+    return statistics.stdev(values) / math.sqrt(len(values))
+
+
+def curve(run: Run) -> tuple[list[int], list[float], list[float]]:
+    """(steps, median over seeds, standard error over seeds) at the run's complete steps."""
+    steps = complete_steps(run)
+    values = [[run.scores[step][seed] for seed in run.seeds] for step in steps]
+    return (steps, [statistics.median(v) for v in values], [standard_error(v) for v in values])
+
+
+def final_result(run: Run) -> dict:
+    """The run's score at its last complete evaluation step (null fields where it has none)."""
+    config_run = run.config.get("run") or {}
+    result = {"logdir": str(run.logdir), "size": run.config.get("size"),
+              "run_steps": config_run.get("steps"), "seeds": len(run.seeds), "step": None,
+              "mean": None, "se": None, "median": None, "per_seed": {},
+              "episodes_per_seed": {}, "episodes": None}
+    steps = complete_steps(run)
+    if not steps:
+        return result
+    step = steps[-1]
+    values = [run.scores[step][seed] for seed in run.seeds]
+    episodes = {seed: run.episodes.get(step, {}).get(seed) for seed in run.seeds}
+    known = [count for count in episodes.values() if count is not None]
+    result.update(step=step, mean=statistics.fmean(values), se=standard_error(values),
+                  median=statistics.median(values),
+                  per_seed={seed: run.scores[step][seed] for seed in run.seeds},
+                  episodes_per_seed=episodes,
+                  episodes=sum(known) if len(known) == len(episodes) else None)
+    return result
+
+
+def normalise(value: float | None, low: float | None, high: float | None) -> float | None:
+    """(value - low) / (high - low); None where a value is missing or high equals low."""
+    if value is None or low is None or high is None or high == low:
+        return None
+    return (value - low) / (high - low) + 0.0  # + 0.0: no -0.0 when high < low
+
+
+def intervals_overlap(a: dict, b: dict) -> bool | None:
+    """Whether the mean ± SE intervals of two final results overlap (touching counts)."""
+    if a["mean"] is None or b["mean"] is None:
+        return None
+    return a["mean"] - a["se"] <= b["mean"] + b["se"] and b["mean"] - b["se"] <= a["mean"] + a["se"]
+
+
+def summarise(runs: list[Run]) -> dict[str, dict]:
+    """method -> final result with ``normalised``, ``normalised_median`` and
+    ``overlaps_dreamerv3`` (null where the reference runs are missing)."""
+    results = {run.name: final_result(run) for run in runs}
+    low, high = results.get(LOW), results.get(HIGH)
+    for name, result in results.items():
+        both = low is not None and high is not None
+        result["normalised"] = (normalise(result["mean"], low["mean"], high["mean"])
+                                if both else None)
+        result["normalised_median"] = (normalise(result["median"], low["median"],
+                                                 high["median"]) if both else None)
+        result["overlaps_dreamerv3"] = (intervals_overlap(result, low)
+                                        if low is not None and name != LOW else None)
+    return results
+
+
+# --------------------------------------------------------------------------------------------
+# Outputs
+# --------------------------------------------------------------------------------------------
+
+
+def _number(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _episodes_cell(result: dict) -> str:
+    counts = list(result["episodes_per_seed"].values())
+    if not counts or None in counts:
+        return "-"
+    per_seed = str(counts[0]) if len(set(counts)) == 1 else ", ".join(map(str, counts))
+    return f"{per_seed} / {result['episodes']:,}"
+
+
+def summary_markdown(env: str, command: str, results: dict[str, dict]) -> str:
+    lines = [f"# {env}: final target-policy scores", "", "Produced by:", "",
+             f"    {command}", "",
+             "| method | size | env steps per run | final step | seeds | episodes per seed / "
+             "total | mean ± SE | median | normalised (mean) | normalised (median) | "
+             "overlaps dreamerv3 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        steps = "-" if r["run_steps"] is None else f"{r['run_steps']:,}"
+        final = "-" if r["step"] is None else f"{r['step']:,}"
+        score = "-" if r["mean"] is None else f"{r['mean']:.3f} ± {r['se']:.3f}"
+        overlap = {True: "yes", False: "no", None: "-"}[r["overlaps_dreamerv3"]]
+        lines.append(f"| {name} | {r['size'] or '-'} | {steps} | {final} | {r['seeds']} | "
+                     f"{_episodes_cell(r)} | {score} | {_number(r['median'])} | "
+                     f"{_number(r['normalised'])} | {_number(r['normalised_median'])} | "
+                     f"{overlap} |")
+    lines += ["",
+              "Each seed's score is its mean episode score at the final step, the last "
+              "evaluation step that every seed of the run reached; mean, standard error (std "
+              "with ddof=1 / sqrt(n)) and median are over seeds. Normalised: (score - "
+              f"{LOW}) / ({HIGH} - {LOW}), from the means or the medians, where both of those "
+              f"runs exist. Overlaps {LOW}: whether the mean ± SE intervals overlap.", ""]
+    return "\n".join(lines)
+
+
+def summary_json(env: str, command: str, results: dict[str, dict]) -> str:
+    return json.dumps({"env": env, "command": command, "policy": POLICY, "methods": results},
+                      indent=2) + "\n"
+
+
+def plot_curves(runs: list[Run], env: str, path: pathlib.Path) -> None:
+    # Figure with the Agg canvas directly: no pyplot, so no global backend or figure state.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(7, 4.5), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.add_subplot()
+    for run in runs:
+        steps, medians, errors = curve(run)
+        if not steps:
+            continue
+        line, = axes.plot(steps, medians, marker="o", markersize=3,
+                          label=f"{run.name} (n={len(run.seeds)})")
+        axes.fill_between(steps, [m - e for m, e in zip(medians, errors)],
+                          [m + e for m, e in zip(medians, errors)], color=line.get_color(),
+                          alpha=0.2, linewidth=0)
+    axes.set_title(f"{env}: median over seeds ± standard error")
+    axes.set_xlabel("env steps")
+    axes.set_ylabel("score (target policy)")
+    if axes.lines:
+        axes.legend()
+    axes.grid(alpha=0.3)
+    figure.savefig(path, dpi=120)
+
+
+def write_summary(runs: list[Run], env: str, command: str, out: pathlib.Path) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    results = summarise(runs)
+    plot_curves(runs, env, out / "curves.png")
+    (out / "summary.json").write_text(summary_json(env, command, results))
+    (out / "summary.md").write_text(summary_markdown(env, command, results))
+    return results
+
+
+# --------------------------------------------------------------------------------------------
+# Running the methods
+# --------------------------------------------------------------------------------------------
+
+
+def child_command(env: str, method: str, seeds: str, logdir: pathlib.Path, steps: str | None,
+                  passthrough: list[str]) -> list[str]:
+    command = [sys.executable, "-m", "experiments.run", f"--env={env}", f"--method={method}",
+               f"--seeds={seeds}", f"--logdir={logdir}"]
+    if steps is not None:
+        command.append(f"--steps={steps}")
+    return command + list(passthrough)
+
+
+def is_noise(line: str) -> bool:
+    return any(word in line.lower() for word in NOISE)
+
+
+def run_method(method: str, command: list[str]) -> int:
+    """Run one method's training command, streaming its output; its exit code."""
+    # Unbuffered, so progress lines arrive as they are printed and not at exit.
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          bufsize=1, env=env) as process:
+        for line in process.stdout:
+            if not is_noise(line):
+                print(f"[{method}] {line.rstrip()}", flush=True)
+    return process.returncode
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+
+def valid_envs() -> list[str]:
+    return [env for env in registry.list_envs() if env in agent_config_lib.TASK_SETTINGS]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    # No abbreviations: a passthrough flag such as --step or --method must not be taken for one
+    # of ours.
+    parser = _Parser(prog="python -m experiments.compare", allow_abbrev=False,
+                     description=__doc__.split("\n\n")[0],
+                     epilog="Other flags are passed to every experiments.run call.")
+    parser.add_argument("--env", required=True, help=f"task ({', '.join(valid_envs())})")
+    parser.add_argument("--methods", default="",
+                        help=f"comma-separated methods ({', '.join(agent_config_lib.METHODS)})")
+    parser.add_argument("--seeds", help="seeds per method: a count (4) or a list (0,3,7)")
+    parser.add_argument("--steps", help="env-step budget of each run (default: the task's)")
+    parser.add_argument("--out", type=pathlib.Path,
+                        help="output folder (default experiments/results/<env>)")
+    parser.add_argument("--plot_only", action="store_true",
+                        help="train nothing; summarise the runs under <out>/runs")
+    return parser
+
+
+def parse_methods(text: str) -> list[str]:
+    names = list(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
+    unknown = [m for m in names if m not in agent_config_lib.METHODS]
+    if unknown:
+        raise UsageError(f"--methods: unknown method(s) {', '.join(unknown)}; valid methods: "
+                         f"{', '.join(agent_config_lib.METHODS)}")
+    return names
+
+
+def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
+    args, passthrough = build_parser().parse_known_args(argv)
+    if args.env not in valid_envs():
+        raise UsageError(f"--env={args.env}: unknown env; valid envs: {', '.join(valid_envs())}")
+    args.methods = parse_methods(args.methods)
+    if not args.plot_only:
+        if not args.methods:
+            raise UsageError("--methods: name at least one method; valid methods: "
+                             f"{', '.join(agent_config_lib.METHODS)}")
+        if args.seeds is None:
+            raise UsageError("--seeds: required unless --plot_only, e.g. --seeds=4")
+    for item in passthrough:
+        if item.split("=")[0] in RESERVED:
+            raise UsageError(f"{item.split('=')[0]}: set by this command for each method "
+                             f"(use --out for the output folder)")
+    args.out = args.out or pathlib.Path("experiments/results") / args.env
+    return args, passthrough
+
+
+def main(argv: list[str] | None = None,
+         runner: Callable[[str, list[str]], int] = run_method) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args, passthrough = parse(argv)
+    except UsageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    runs_dir = args.out / "runs"
+    failed: list[tuple[str, int]] = []
+    if not args.plot_only:
+        for index, method in enumerate(args.methods, 1):
+            logdir = runs_dir / method
+            print(f"== method {index}/{len(args.methods)}: {method} -> {logdir}", flush=True)
+            code = runner(method, child_command(args.env, method, args.seeds, logdir,
+                                                args.steps, passthrough))
+            if code == 2:
+                print(f"error: experiments.run rejected the arguments for {method} (exit code "
+                      f"2; its message is above)", file=sys.stderr)
+                return 2
+            if code != 0:
+                print(f"== {method} failed with exit code {code}; going on with the others",
+                      flush=True)
+                failed.append((method, code))
+    runs = read_runs(runs_dir)
+    if args.plot_only and args.methods:
+        runs = [run for run in runs if run.name in args.methods]
+    other_env = [run.name for run in runs if run.config.get("env", args.env) != args.env]
+    if other_env:
+        print(f"note: left out runs of another env than {args.env}: {', '.join(other_env)}")
+        runs = [run for run in runs if run.name not in other_env]
+    if runs:
+        command = shlex.join(["python", "-m", "experiments.compare", *argv])
+        write_summary(runs, args.env, command, args.out)
+        print(f"== wrote {args.out / 'curves.png'}, {args.out / 'summary.json'}, "
+              f"{args.out / 'summary.md'}\n")
+        print((args.out / "summary.md").read_text(), flush=True)
+    else:
+        print(f"error: no run folder with a scores.jsonl under {runs_dir}"
+              + ("; train first (without --plot_only)" if args.plot_only else ""),
+              file=sys.stderr)
+    if failed:
+        details = ", ".join(f"{method} (exit code {code})" for method, code in failed)
+        print(f"error: failed: {details}", file=sys.stderr)
+        return 1
+    return 0 if runs else (2 if args.plot_only else 1)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

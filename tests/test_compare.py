@@ -1,0 +1,227 @@
+"""experiments/compare.py on hand-written run folders with known answers (nothing trains)."""
+
+import json
+import math
+import pathlib
+import sys
+
+import pytest
+import yaml
+
+from experiments import compare
+
+SEEDS = (0, 1, 2)
+# method -> step -> per-seed scores (None: that seed has not reached the step)
+SCORES = {
+    "dreamerv3": {0: [0.0, 0.1, 0.2], 1000: [0.1, 0.1, 0.1], 2000: [0.1, 0.2, 0.3]},
+    "dreamerv3_privileged": {0: [0.1, 0.1, 0.1], 1000: [0.5, 0.5, 0.5],
+                             2000: [0.6, 0.8, 1.0]},
+    # seed 2 has not reached 2000 yet, so the final step is 1000
+    "scaffolder": {0: [0.0, 0.0, 0.0], 1000: [0.1, 0.2, 0.6], 2000: [1.0, 1.0, None]},
+}
+
+
+def _write_run(logdir, method, scores, episodes=4, eval_episodes=4, env="blind_nav"):
+    """A run folder as experiments.run writes it; ``episodes=None`` leaves ``episode_scores``
+    out of the records (older runs), so the config's ``run.eval_episodes`` counts."""
+    logdir = pathlib.Path(logdir)
+    logdir.mkdir(parents=True, exist_ok=True)
+    config = {"env": env, "method": method, "size": "debug",
+              "run": {"steps": 2000, "seeds": list(SEEDS), "eval_episodes": eval_episodes}}
+    (logdir / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    lines = []
+    for step, per_seed in scores.items():
+        for seed, score in zip(SEEDS, per_seed):
+            if score is None:
+                continue
+            record = {"step": step, "seed": seed, "policy": "target", "score": score,
+                      "return": score, "length": 50.0}
+            if episodes is not None:
+                record["episode_scores"] = [score] * episodes
+            lines.append(record)
+            lines.append({**record, "policy": "explore", "score": 9.0})  # never compared
+    (logdir / "scores.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    return logdir
+
+
+def _write_all(out):
+    runs = out / "runs"
+    _write_run(runs / "dreamerv3", "dreamerv3", SCORES["dreamerv3"])
+    _write_run(runs / "dreamerv3_privileged", "dreamerv3_privileged",
+               SCORES["dreamerv3_privileged"], episodes=None, eval_episodes=5)
+    _write_run(runs / "scaffolder", "scaffolder", SCORES["scaffolder"], episodes=6)
+    # A resumed run evaluated step 2000 of dreamerv3's seed 0 again: the later line counts.
+    with open(runs / "dreamerv3" / "scores.jsonl", "r+") as f:
+        text = f.read()
+        f.seek(0)
+        f.write(json.dumps({"step": 2000, "seed": 0, "policy": "target", "score": 0.9,
+                            "return": 0.9, "length": 50.0, "episode_scores": [0.9] * 4})
+                + "\n" + text)
+    return runs
+
+
+def _se(values):
+    mean = sum(values) / len(values)
+    return math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1) / len(values))
+
+
+def test_final_scores_normalisation_and_overlap_are_the_hand_computed_ones(tmp_path):
+    runs = compare.read_runs(_write_all(tmp_path))
+    assert [run.name for run in runs] == ["scaffolder", "dreamerv3", "dreamerv3_privileged"]
+    results = compare.summarise(runs)
+    low, high, scaff = (results[m] for m in ("dreamerv3", "dreamerv3_privileged", "scaffolder"))
+
+    assert low["step"] == 2000 and high["step"] == 2000 and scaff["step"] == 1000
+    assert low["mean"] == pytest.approx(0.2) and low["median"] == pytest.approx(0.2)
+    assert low["se"] == pytest.approx(0.1 / math.sqrt(3))
+    assert low["per_seed"] == pytest.approx({0: 0.1, 1: 0.2, 2: 0.3})
+    assert high["mean"] == pytest.approx(0.8) and high["se"] == pytest.approx(0.2 / math.sqrt(3))
+    assert scaff["mean"] == pytest.approx(0.3) and scaff["median"] == pytest.approx(0.2)
+    assert scaff["se"] == pytest.approx(_se([0.1, 0.2, 0.6]))
+    assert scaff["se"] == pytest.approx(math.sqrt(0.07 / 3))
+
+    assert low["episodes_per_seed"] == {0: 4, 1: 4, 2: 4} and low["episodes"] == 12
+    assert high["episodes_per_seed"] == {0: 5, 1: 5, 2: 5} and high["episodes"] == 15
+    assert scaff["episodes"] == 18 and scaff["seeds"] == 3
+    assert scaff["size"] == "debug" and scaff["run_steps"] == 2000
+
+    # (score - 0.2) / (0.8 - 0.2), from the means and from the medians
+    assert scaff["normalised"] == pytest.approx(1 / 6)
+    assert scaff["normalised_median"] == pytest.approx(0.0)
+    assert low["normalised"] == 0.0 and high["normalised"] == pytest.approx(1.0)
+    assert high["normalised_median"] == pytest.approx(1.0)
+    # scaffolder [0.147, 0.453] meets dreamerv3's [0.142, 0.258]; privileged [0.685, 0.915] not
+    assert scaff["overlaps_dreamerv3"] is True
+    assert high["overlaps_dreamerv3"] is False
+    assert low["overlaps_dreamerv3"] is None
+
+
+def test_curves_use_only_steps_every_seed_reached(tmp_path):
+    runs = {run.name: run for run in compare.read_runs(_write_all(tmp_path))}
+    steps, medians, errors = compare.curve(runs["scaffolder"])
+    assert steps == [0, 1000]
+    assert medians == pytest.approx([0.0, 0.2]) and errors == pytest.approx([0.0, _se([0.1, 0.2,
+                                                                                         0.6])])
+    assert compare.standard_error([0.7]) == 0.0
+
+
+def test_normalisation_needs_both_references_and_a_nonzero_gap(tmp_path):
+    assert compare.normalise(0.5, 0.3, 0.3) is None
+    assert compare.normalise(None, 0.0, 1.0) is None
+    runs = _write_all(tmp_path)
+    for path in (runs / "dreamerv3_privileged").iterdir():
+        path.unlink()
+    (runs / "dreamerv3_privileged").rmdir()
+    results = compare.summarise(compare.read_runs(runs))
+    assert set(results) == {"scaffolder", "dreamerv3"}
+    assert results["scaffolder"]["normalised"] is None
+    assert results["scaffolder"]["normalised_median"] is None
+    assert results["scaffolder"]["overlaps_dreamerv3"] is True
+
+
+def test_plot_only_writes_the_png_json_and_markdown(tmp_path, capsys):
+    _write_all(tmp_path)
+    argv = ["--env=blind_nav", "--plot_only", f"--out={tmp_path}"]
+    assert compare.main(argv) == 0
+    png = (tmp_path / "curves.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["env"] == "blind_nav"
+    assert summary["command"] == f"python -m experiments.compare {' '.join(argv)}"
+    assert list(summary["methods"]) == ["scaffolder", "dreamerv3", "dreamerv3_privileged"]
+    assert summary["methods"]["scaffolder"]["normalised"] == pytest.approx(1 / 6)
+    assert summary["methods"]["dreamerv3"]["normalised_median"] == 0.0
+    assert summary["methods"]["dreamerv3"]["overlaps_dreamerv3"] is None
+    markdown = (tmp_path / "summary.md").read_text()
+    assert f"python -m experiments.compare {' '.join(argv)}" in markdown
+    assert "| scaffolder | debug | 2,000 | 1,000 | 3 | 6 / 18 | 0.300 ± 0.153 | 0.200 | 0.167 " \
+           "| 0.000 | yes |" in markdown
+    assert "| dreamerv3 | debug | 2,000 | 2,000 | 3 | 4 / 12 | 0.200 ± 0.058 | 0.200 | 0.000 " \
+           "| 0.000 | - |" in markdown
+    assert "| dreamerv3_privileged | debug | 2,000 | 2,000 | 3 | 5 / 15 | 0.800 ± 0.115 | " \
+           "0.800 | 1.000 | 1.000 | no |" in markdown
+    assert "| scaffolder |" in capsys.readouterr().out
+    # --methods picks some of the runs
+    assert compare.main(argv + ["--methods=scaffolder"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert list(summary["methods"]) == ["scaffolder"]
+    assert summary["methods"]["scaffolder"]["normalised"] is None
+
+
+def test_plot_only_without_runs_exits_2(tmp_path, capsys):
+    assert compare.main(["--env=blind_nav", "--plot_only", f"--out={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: no run folder with a scores.jsonl") and str(tmp_path) in err
+    assert not (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["--env=nope", "--methods=scaffolder", "--seeds=1"], ["--env", "blind_nav", "blind_cube"]),
+    (["--env=blind_nav", "--methods=scaffolder,bogus", "--seeds=1"],
+     ["--methods", "bogus", "dreamerv3_privileged", "no_scaff_wm"]),
+    (["--env=blind_nav", "--seeds=1"], ["--methods", "scaffolder"]),
+    (["--env=blind_nav", "--methods=scaffolder"], ["--seeds"]),
+    (["--methods=scaffolder", "--seeds=1"], ["--env"]),
+    (["--env=blind_nav", "--methods=scaffolder", "--seeds=1", "--logdir=x"], ["--logdir", "--out"]),
+])
+def test_bad_input_exits_2_with_one_line_naming_the_valid_values(argv, names, tmp_path, capsys):
+    calls = []
+    code = compare.main(argv + [f"--out={tmp_path}"], runner=lambda *a: calls.append(a) or 0)
+    err = capsys.readouterr().err
+    assert code == 2 and not calls
+    assert err.startswith("error: ") and err.count("\n") == 1
+    for name in names:
+        assert name in err
+
+
+def _fake_runner(calls, fail=(), codes=None):
+    def runner(method, command):
+        calls.append((method, command))
+        if method in fail:
+            return (codes or {}).get(method, 1)
+        logdir = next(a.split("=", 1)[1] for a in command if a.startswith("--logdir="))
+        _write_run(logdir, method, SCORES[method])
+        return 0
+    return runner
+
+
+def test_main_runs_each_method_with_its_logdir_and_the_passthrough(tmp_path, capsys):
+    calls = []
+    passthrough = ["--configs=debug", "--task.grid_size=5", "--size", "debug",
+                   "--eval_every=500", "--compile_cache=none"]
+    code = compare.main(["--env=blind_nav", "--methods=scaffolder,dreamerv3,dreamerv3_privileged",
+                         "--seeds=3", "--steps", "2000", f"--out={tmp_path}", *passthrough],
+                        runner=_fake_runner(calls, fail=("dreamerv3_privileged",)))
+    assert code == 1
+    assert [method for method, _ in calls] == ["scaffolder", "dreamerv3", "dreamerv3_privileged"]
+    for method, command in calls:
+        assert command == [sys.executable, "-m", "experiments.run", "--env=blind_nav",
+                           f"--method={method}", "--seeds=3",
+                           f"--logdir={tmp_path / 'runs' / method}", "--steps=2000",
+                           *passthrough]
+    captured = capsys.readouterr()
+    assert f"== method 2/3: dreamerv3 -> {tmp_path / 'runs' / 'dreamerv3'}" in captured.out
+    assert "dreamerv3_privileged failed with exit code 1" in captured.out
+    assert "dreamerv3_privileged (exit code 1)" in captured.err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert list(summary["methods"]) == ["scaffolder", "dreamerv3"]
+    assert summary["methods"]["scaffolder"]["overlaps_dreamerv3"] is True
+    assert (tmp_path / "curves.png").exists()
+
+
+def test_a_usage_error_of_a_run_stops_at_once_with_2(tmp_path, capsys):
+    calls = []
+    runner = _fake_runner(calls, fail=("scaffolder",), codes={"scaffolder": 2})
+    assert compare.main(["--env=blind_nav", "--methods=scaffolder,dreamerv3", "--seeds=3",
+                         f"--out={tmp_path}"], runner=runner) == 2
+    assert [method for method, _ in calls] == ["scaffolder"]
+    assert "scaffolder" in capsys.readouterr().err
+    assert not (tmp_path / "summary.json").exists()
+
+
+def test_run_method_streams_prefixed_lines_without_warp_noise(capsys):
+    script = ("import sys; print('step 1'); print('Failed to import warp: no module'); "
+              "print('to stderr', file=sys.stderr); sys.exit(3)")
+    assert compare.run_method("scaffolder", [sys.executable, "-c", script]) == 3
+    out = capsys.readouterr().out.splitlines()
+    assert out == ["[scaffolder] step 1", "[scaffolder] to stderr"]
