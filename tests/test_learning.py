@@ -29,17 +29,18 @@ from scaffolder_jax.behavior import TARGET_STATE, named_state, state_input
 
 EVAL_EPISODES = 64          # behind every success rate below
 PROBE_STEPS = 3_000         # env steps (= updates at the debug train ratio) per probe run
-CUE_STEPS = 8_000
+CUE_STEPS = 3_000
 NAV_STEPS = 32_000
 NAV_MIN_SUCCESS = 0.85
 VALUE_TOLERANCE = 0.10      # relative
 # The probes' settings. Learning rates of 1e-3: at the debug size (32 units) the defaults (1e-4
 # for the world model, 3e-5 for actor and critic) move a critic by 0.001 in 3,000 updates. No
-# free nats for the dynamics loss: a probe's whole observation holds under one nat (a bit is
-# 0.69), so DreamerV3's 1-nat free bits would leave the prior untrained and imagination blind
-# to the cue; real tasks carry far more and train with the defaults.
+# free nats: a probe's whole observation holds a nat or two (a bit is 0.69), and under
+# DreamerV3's 1-nat free bits the prior is not trained on it and the posterior may keep what
+# the prior cannot predict, so imagination goes blind to it (the sign probe's values came out
+# ±0.7 instead of ±1, the constant probe's 33% low); real tasks carry far more than a nat.
 PROBE_FLAGS = ("--agent.model_opt.lr=1e-3", "--agent.actor_opt.lr=1e-3",
-               "--agent.critic_opt.lr=1e-3", "--agent.dyn_free=0")
+               "--agent.critic_opt.lr=1e-3", "--agent.dyn_free=0", "--agent.rep_free=0")
 
 
 def train(logdir, env: str, method: str, steps: int, *overrides: str):
@@ -84,9 +85,11 @@ def first_step(setup, state, cues):
 
 
 def assert_close(measured, expected, what: str):
-    assert abs(measured - expected) <= VALUE_TOLERANCE * abs(expected), (
-        f"{what}: {measured:.3f}, analytic {expected:.3f} (tolerance "
-        f"{VALUE_TOLERANCE:.0%})")
+    """Within 10% of the analytic value, or of the reward's unit where the value is smaller (a
+    value near 0 has no meaningful relative error)."""
+    tolerance = VALUE_TOLERANCE * max(abs(expected), 1.0)
+    assert abs(measured - expected) <= tolerance, (
+        f"{what}: {measured:.3f}, analytic {expected:.3f} (tolerance {tolerance:.3f})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -169,20 +172,22 @@ def test_scaffolded_critic_knows_the_privileged_bit(privileged_runs):
     task = setup.task
     values, probs = first_step(setup, state, [0, 1])
     for bit in (0, 1):
-        # v(s⁻, s⁺) of the blind π⁻: 1 + q for bit 1, 1 − q for bit 0 (q = π⁻(action 1))
+        # v(s⁻, s⁺) of the blind π⁻: 1 + q for bit 1, 1 − q for bit 0 (q = π⁻(action 1), bonus 1)
         expected = task.blind_value(bit, float(probs[bit, 1]))
         assert_close(float(values["critic"][bit]), expected, f"v(s⁻, s⁺ | bit {bit})")
         # v⁺(s⁺) of π⁺, which follows the bit: return 2 for bit 1, 1 for bit 0
-        assert_close(float(values["full_critic"][bit]), 1.0 + bit, f"v⁺(s⁺ | bit {bit})")
+        assert_close(float(values["full_critic"][bit]), task.sighted_value(bit),
+                     f"v⁺(s⁺ | bit {bit})")
 
 
 @pytest.mark.xdist_group("learning-privileged")
 def test_target_only_critic_predicts_the_average(privileged_runs):
     setup, state, _ = privileged_runs["dreamerv3"]
     values, _ = first_step(setup, state, [0, 1])
-    # blind to the bit, any policy's value is the average over bits: 1
+    # blind to the bit, any policy's value is the average over bits: (1 + bonus) / 2 = 1
+    average = (1.0 + setup.task.config.bonus) / 2
     for bit in (0, 1):
-        assert_close(float(values["critic"][bit]), 1.0, f"v(s⁻), bit {bit} hidden")
+        assert_close(float(values["critic"][bit]), average, f"v(s⁻), bit {bit} hidden")
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,15 +18,16 @@ Each probe's analytic answer is a function of its config and the discount γ:
   one-hot; that action gives reward 1, every other 0. The best policy's success rate is 1; a
   uniform policy's is 1 / ``num_actions``.
 - ``probe_privileged_cue``: one step, two actions. The rewarded action a* is a bit p shown only in
-  the privileged stream (the target stream is a constant). Reward: [a = a*] + p, so a policy that
-  sees p succeeds always (return 2 for p = 1, 1 for p = 0), while for a policy blind to p both
-  actions are worth 1 on average and its success rate is 1/2. For a blind policy choosing action
-  1 with probability q, the value given p is 1 + q (p = 1) and 1 − q (p = 0), and 1 on average
-  over p: a critic that reads the privileged state should learn the first two, a critic on the
-  target state alone the average.
+  the privileged stream (the target stream is a constant). Reward: [a = a*] + b·p (b =
+  ``bonus``, 1), so a policy that sees p succeeds always (return 1 + b for p = 1, 1 for p = 0),
+  while for a policy blind to p both actions are worth (1 + b) / 2 on average and its success
+  rate is 1/2. For a blind policy choosing action 1 with probability q, the value given p is
+  b + q (p = 1) and 1 − q (p = 0), and (1 + b) / 2 over both: a critic that reads the
+  privileged state should learn the first two, a critic on the target state alone the average.
 
-The score of every probe is the episode's success (``probe_cue``, ``probe_privileged_cue``: the
-rewarded action was taken) or its return (the other two).
+Observations span [0, ``obs_scale``] (10; ``OBS_SCALE`` says why). The score of every probe is
+the episode's success (``probe_cue``, ``probe_privileged_cue``: the rewarded action was taken)
+or its return (the other two).
 """
 
 from __future__ import annotations
@@ -38,6 +39,14 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs_mjx.core import ActionSpec, Env, EnvState, ObsSpec, initial_state, next_state, vector
+
+
+# Observations span [0, OBS_SCALE], not [0, 1]. A DreamerV3 decoder is a unit-variance Gaussian
+# on symlog(obs): confusing a 0/1 cue costs it under one nat, less than the representation loss
+# saves by blurring the posterior, so a small world model keeps its cues ambiguous (at the debug
+# size one first-step posterior in nine named the wrong cue, and the constant probe's value
+# came out 35% low). At 10 a confusion costs 5.8 nats.
+OBS_SCALE = 10.0
 
 
 @struct.dataclass
@@ -93,6 +102,7 @@ class ProbeConstant(_Probe):
     @dataclasses.dataclass(frozen=True)
     class Config:
         episode_length: int = 5
+        obs_scale: float = OBS_SCALE
 
     def __init__(self, config: "ProbeConstant.Config"):
         if config.episode_length < 1:
@@ -105,8 +115,9 @@ class ProbeConstant(_Probe):
 
     def _observe(self, physics):
         left = 1.0 - physics.step.astype(jnp.float32) / self.episode_length
-        return {"target": {"time_left": left[None]},
-                "privileged": {"distractor": physics.cue.astype(jnp.float32)[None]}}
+        scale = self.config.obs_scale
+        return {"target": {"time_left": scale * left[None]},
+                "privileged": {"distractor": scale * physics.cue.astype(jnp.float32)[None]}}
 
     def _reward(self, physics, action_index):
         return jnp.ones((), jnp.float32)
@@ -121,7 +132,8 @@ class ProbeSign(_Probe):
 
     @dataclasses.dataclass(frozen=True)
     class Config:
-        pass
+        magnitude: float = 1.0   # the reward is ±magnitude
+        obs_scale: float = OBS_SCALE
 
     episode_length = 1
 
@@ -132,16 +144,16 @@ class ProbeSign(_Probe):
         self.action_spec = ActionSpec(size=2, discrete=True)
 
     def _observe(self, physics):
-        return {"target": {"bit": physics.cue.astype(jnp.float32)[None]},
+        bit = self.config.obs_scale * physics.cue.astype(jnp.float32)[None]
+        return {"target": {"bit": bit},
                 "privileged": {"constant": jnp.ones((1,), jnp.float32)}}
 
     def _reward(self, physics, action_index):
-        return 2.0 * physics.cue.astype(jnp.float32) - 1.0
+        return self.config.magnitude * (2.0 * physics.cue.astype(jnp.float32) - 1.0)
 
-    @staticmethod
-    def value(bit: int) -> float:
+    def value(self, bit: int) -> float:
         """The first state's value for the shown bit."""
-        return 1.0 if bit else -1.0
+        return self.config.magnitude if bit else -self.config.magnitude
 
 
 class ProbeCue(_Probe):
@@ -150,6 +162,7 @@ class ProbeCue(_Probe):
     @dataclasses.dataclass(frozen=True)
     class Config:
         num_actions: int = 4
+        obs_scale: float = OBS_SCALE
 
     episode_length = 1
 
@@ -163,7 +176,8 @@ class ProbeCue(_Probe):
         self.action_spec = ActionSpec(size=config.num_actions, discrete=True)
 
     def _observe(self, physics):
-        return {"target": {"cue": jax.nn.one_hot(physics.cue, self.num_cues)},
+        cue = self.config.obs_scale * jax.nn.one_hot(physics.cue, self.num_cues)
+        return {"target": {"cue": cue},
                 "privileged": {"constant": jnp.ones((1,), jnp.float32)}}
 
     def _reward(self, physics, action_index):
@@ -181,7 +195,8 @@ class ProbePrivilegedCue(_Probe):
 
     @dataclasses.dataclass(frozen=True)
     class Config:
-        pass
+        bonus: float = 1.0   # paid when the bit is 1, whatever the action
+        obs_scale: float = OBS_SCALE
 
     episode_length = 1
 
@@ -192,11 +207,13 @@ class ProbePrivilegedCue(_Probe):
         self.action_spec = ActionSpec(size=2, discrete=True)
 
     def _observe(self, physics):
+        bit = self.config.obs_scale * physics.cue.astype(jnp.float32)[None]
         return {"target": {"constant": jnp.ones((1,), jnp.float32)},
-                "privileged": {"bit": physics.cue.astype(jnp.float32)[None]}}
+                "privileged": {"bit": bit}}
 
     def _reward(self, physics, action_index):
-        return (action_index == physics.cue).astype(jnp.float32) + physics.cue
+        return ((action_index == physics.cue).astype(jnp.float32)
+                + self.config.bonus * physics.cue)
 
     def _success(self, physics, action_index):
         return (action_index == physics.cue).astype(jnp.float32)
@@ -204,8 +221,11 @@ class ProbePrivilegedCue(_Probe):
     def score(self, episode):
         return episode["sum"]["success"]
 
-    @staticmethod
-    def blind_value(bit: int, prob_action_one: float) -> float:
+    def blind_value(self, bit: int, prob_action_one: float) -> float:
         """The first state's value given the bit, for a policy blind to it that picks action 1
         with probability ``prob_action_one``."""
-        return 1.0 + prob_action_one if bit else 1.0 - prob_action_one
+        return self.config.bonus + prob_action_one if bit else 1.0 - prob_action_one
+
+    def sighted_value(self, bit: int) -> float:
+        """The first state's value given the bit, for a policy that follows it."""
+        return 1.0 + self.config.bonus * bit
