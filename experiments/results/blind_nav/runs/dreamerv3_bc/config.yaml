@@ -1,18 +1,18 @@
 env: blind_nav
-method: scaffolder
-size: xsmall
-logdir: /tmp/learn/scaffolder
+method: dreamerv3_bc
+size: debug
+logdir: /tmp/cmpout2/blind_nav/runs/dreamerv3_bc
 run:
-  steps: 80000
-  num_envs: 16
-  train_ratio: 32.0
-  replay_size: 1000000
+  steps: 16000
+  num_envs: 2
+  train_ratio: 32
+  replay_size: 2000
   expl_until: 0
-  eval_every: 5000
-  eval_episodes: 15
+  eval_every: 4000
+  eval_episodes: 32
   eval_initial: true
-  save_every: 900.0
-  chunk_steps: 4096
+  save_every: 60.0
+  chunk_steps: 2048
   max_nonfinite_streak: 10
   seeds:
   - 0
@@ -26,66 +26,64 @@ run:
   env_devices: 1
 agent:
   method:
-    name: scaffolder
+    name: dreamerv3_bc
     arch: dual
     enc_keys: target
     full_enc_keys: full
-    dec_keys: full
+    dec_keys: target
     full_dec_keys: full
-    pred_embed: true
-    train_policy_in_full_wm: true
+    pred_embed: false
+    train_policy_in_full_wm: false
     critic_inputs:
     - deter
     - stoch
-    - full_deter
-    - full_stoch
     full_policy_rollout_every: 1
-    model_opt_shared: true
-    bc_weight: 0.0
+    model_opt_shared: false
+    bc_weight: 0.01
     guided_keep_until: null
     eval_obs: target
-  size: xsmall
+  size: debug
   rssm:
-    deter: 256
-    units: 256
-    stoch: 32
-    classes: 32
+    deter: 32
+    units: 32
+    stoch: 4
+    classes: 4
     unimix: 0.01
     action_clip: 1.0
     unroll: 1
     hoist_weight_grads: true
   encoder:
-    mlp_layers: 5
-    mlp_units: 1024
-    cnn_depth: 24
+    mlp_layers: 2
+    mlp_units: 32
+    cnn_depth: 4
     minres: 4
     symlog_inputs: true
   decoder:
-    mlp_layers: 5
-    mlp_units: 1024
-    cnn_depth: 24
+    mlp_layers: 2
+    mlp_units: 32
+    cnn_depth: 4
     minres: 4
   reward_head:
     layers: 1
-    units: 256
+    units: 32
     norm: true
     outscale: 0.0
     bins: 255
   cont_head:
     layers: 1
-    units: 256
+    units: 32
     norm: true
     outscale: 1.0
     bins: 255
   embed_head:
     layers: 1
-    units: 256
+    units: 32
     norm: false
     outscale: 1.0
     bins: 255
   actor:
     layers: 1
-    units: 256
+    units: 32
     outscale: 1.0
     minstd: 0.1
     maxstd: 1.0
@@ -94,22 +92,22 @@ agent:
     grad: auto
   critic:
     layers: 1
-    units: 256
+    units: 32
     outscale: 0.0
     bins: 255
     slowreg: 1.0
     slow_fraction: 0.02
     slow_update_every: 1
   model_opt:
-    lr: 0.0001
+    lr: 0.001
     eps: 1.0e-08
     clip: 1000.0
   actor_opt:
-    lr: 3.0e-05
+    lr: 0.0001
     eps: 1.0e-05
     clip: 100.0
   critic_opt:
-    lr: 3.0e-05
+    lr: 0.0001
     eps: 1.0e-05
     clip: 100.0
   loss_scales:
@@ -131,14 +129,16 @@ agent:
     perchi: 95.0
   horizon: 333
   return_lambda: 0.95
-  imag_horizon: 15
+  imag_horizon: 4
   imag_unroll: 1
-  batch_size: 16
-  batch_length: 64
-  budget: 80000
-  precision: bfloat16
+  imag_fused: true
+  batch_size: 4
+  batch_length: 8
+  budget: 16000
+  precision: float32
   ignore_keys:
   - sim_state
+  td_probe: false
 task:
-  grid_size: 15
-  episode_length: 100
+  grid_size: 5
+  episode_length: 10
