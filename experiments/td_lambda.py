@@ -35,6 +35,7 @@ import sys
 import numpy as np
 
 from experiments import run as run_cli
+from experiments.summarize import read_jsonl
 
 FILE = "td_lambda.jsonl"
 FIELDS = ("transitions", "mae_scaffolded", "mae_target", "advantage", "mc_return")
@@ -116,12 +117,6 @@ def append_records(path: pathlib.Path, records: list[dict]) -> None:
     with open(path, "a") as f:
         for record in records:
             f.write(json.dumps(record) + "\n")
-
-
-def read_records(path: pathlib.Path) -> list[dict]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def by_step(records: list[dict]) -> dict[int, list[dict]]:
@@ -221,7 +216,7 @@ def report_markdown(rows: list[dict], title: str, command: str) -> str:
 
 def write_outputs(out: pathlib.Path, title: str, command: str) -> None:
     """td_lambda.png and td_lambda.md from every record of td_lambda.jsonl."""
-    rows = step_statistics(read_records(out / FILE))
+    rows = step_statistics(read_jsonl(out / FILE))
     if not rows:
         return
     write_plot(out / "td_lambda.png", rows, title)

@@ -55,6 +55,16 @@ class ProbePhysics:
     cue: jax.Array  # int32 (): the probe's random draw (bit or rewarded action), fixed per episode
 
 
+def _shown_bit(physics: ProbePhysics, scale: float) -> jax.Array:
+    """The episode's bit as a 1-d observation: 0 or ``scale``."""
+    return scale * physics.cue.astype(jnp.float32)[None]
+
+
+def _constant() -> jax.Array:
+    """A 1-d observation that never changes (a stream with nothing to tell)."""
+    return jnp.ones((1,), jnp.float32)
+
+
 def _sim_state(physics: ProbePhysics) -> jax.Array:
     """RMA+'s simulator state: the step and the episode's draw."""
     return jnp.stack([physics.step, physics.cue]).astype(jnp.float32)
@@ -117,7 +127,7 @@ class ProbeConstant(_Probe):
         left = 1.0 - physics.step.astype(jnp.float32) / self.episode_length
         scale = self.config.obs_scale
         return {"target": {"time_left": scale * left[None]},
-                "privileged": {"distractor": scale * physics.cue.astype(jnp.float32)[None]}}
+                "privileged": {"distractor": _shown_bit(physics, scale)}}
 
     def _reward(self, physics, action_index):
         return jnp.ones((), jnp.float32)
@@ -144,9 +154,8 @@ class ProbeSign(_Probe):
         self.action_spec = ActionSpec(size=2, discrete=True)
 
     def _observe(self, physics):
-        bit = self.config.obs_scale * physics.cue.astype(jnp.float32)[None]
-        return {"target": {"bit": bit},
-                "privileged": {"constant": jnp.ones((1,), jnp.float32)}}
+        return {"target": {"bit": _shown_bit(physics, self.config.obs_scale)},
+                "privileged": {"constant": _constant()}}
 
     def _reward(self, physics, action_index):
         return self.config.magnitude * (2.0 * physics.cue.astype(jnp.float32) - 1.0)
@@ -177,11 +186,10 @@ class ProbeCue(_Probe):
 
     def _observe(self, physics):
         cue = self.config.obs_scale * jax.nn.one_hot(physics.cue, self.num_cues)
-        return {"target": {"cue": cue},
-                "privileged": {"constant": jnp.ones((1,), jnp.float32)}}
+        return {"target": {"cue": cue}, "privileged": {"constant": _constant()}}
 
     def _reward(self, physics, action_index):
-        return (action_index == physics.cue).astype(jnp.float32)
+        return self._success(physics, action_index)
 
     def _success(self, physics, action_index):
         return (action_index == physics.cue).astype(jnp.float32)
@@ -207,9 +215,8 @@ class ProbePrivilegedCue(_Probe):
         self.action_spec = ActionSpec(size=2, discrete=True)
 
     def _observe(self, physics):
-        bit = self.config.obs_scale * physics.cue.astype(jnp.float32)[None]
-        return {"target": {"constant": jnp.ones((1,), jnp.float32)},
-                "privileged": {"bit": bit}}
+        return {"target": {"constant": _constant()},
+                "privileged": {"bit": _shown_bit(physics, self.config.obs_scale)}}
 
     def _reward(self, physics, action_index):
         return ((action_index == physics.cue).astype(jnp.float32)
