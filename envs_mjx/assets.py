@@ -53,19 +53,29 @@ SUITE_FILES = (
 )
 
 
+class AssetError(FileNotFoundError):
+    """The suite's asset files are missing or incomplete: the message says where to get them."""
+
+
+def _missing_from(folder: pathlib.Path) -> list[str]:
+    """The files an exported folder's manifest lists that are not there (any more)."""
+    listed = json.loads((folder / MANIFEST).read_text()).get("files", {})
+    return sorted(name for name in listed if not (folder / name).is_file())
+
+
 def _wheel_root() -> pathlib.Path:
     try:
         dist = importlib.metadata.distribution(DISTRIBUTION)
     except importlib.metadata.PackageNotFoundError:
-        raise FileNotFoundError(
+        raise AssetError(
             f"the {DISTRIBUTION} distribution is not installed and {ENV_VAR} is not set. Either "
             f"`pip install {DISTRIBUTION}=={PINNED_VERSION}`, or on a machine that has it run "
             f"`python -m envs_mjx.assets export DIR`, copy DIR here and set {ENV_VAR}=DIR"
         ) from None
     if dist.version != PINNED_VERSION:
-        raise RuntimeError(f"{DISTRIBUTION} {dist.version} is installed but the suite is pinned "
-                           f"to {PINNED_VERSION} (its models differ between releases); install "
-                           f"{DISTRIBUTION}=={PINNED_VERSION} or set {ENV_VAR}")
+        raise AssetError(f"{DISTRIBUTION} {dist.version} is installed but the suite is pinned "
+                         f"to {PINNED_VERSION} (its models differ between releases); install "
+                         f"{DISTRIBUTION}=={PINNED_VERSION} or set {ENV_VAR}")
     return pathlib.Path(dist.locate_file(_WHEEL_ASSETS))
 
 
@@ -75,9 +85,15 @@ def root() -> pathlib.Path:
     if override:
         folder = pathlib.Path(override).expanduser()
         if not (folder / MANIFEST).is_file():
-            raise FileNotFoundError(
+            raise AssetError(
                 f"{ENV_VAR}={override!r} is not an exported asset folder (no {MANIFEST}); make one "
                 f"with `python -m envs_mjx.assets export DIR`")
+        missing = _missing_from(folder)
+        if missing:
+            raise AssetError(
+                f"{ENV_VAR}={override!r} lacks {len(missing)} of its files ({', '.join(missing[:3])}"
+                f"{', ...' if len(missing) > 3 else ''}); export the folder again with "
+                f"`python -m envs_mjx.assets export DIR`")
         return folder
     return _wheel_root()
 
@@ -87,7 +103,7 @@ def path(relative: str) -> pathlib.Path:
     location = root() / relative
     if not location.is_file():
         source = f"{ENV_VAR}={os.environ[ENV_VAR]}" if os.environ.get(ENV_VAR) else DISTRIBUTION
-        raise FileNotFoundError(f"asset {relative!r} not found in {source} ({location}); the "
+        raise AssetError(f"asset {relative!r} not found in {source} ({location}); the "
                                 f"suite's files are {', '.join(SUITE_FILES)}")
     return location
 

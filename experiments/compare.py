@@ -43,13 +43,12 @@ from collections.abc import Callable
 import yaml
 
 from envs_mjx import registry
-from experiments.summarize import read_jsonl, scores_by_step
+from experiments.summarize import episodes_by_step, read_jsonl, scores_by_step
+from scaffolder_jax.logger import standard_error
 from scaffolder_jax import config as agent_config_lib
 
 LOW, HIGH = "dreamerv3", "dreamerv3_privileged"  # the normalisation's 0 and 1
 POLICY = "target"  # the policy a method deploys, so the one compared
-# mujoco.mjx reports its optional warp backend on import in every child; that is no progress.
-NOISE = ("warp",)
 # experiments.run flags that this command sets itself for each method (--env, --seeds and --steps
 # are its own flags, so they never reach the passthrough).
 RESERVED = ("--method", "--logdir")
@@ -77,19 +76,6 @@ class Run:
 # --------------------------------------------------------------------------------------------
 # Reading runs
 # --------------------------------------------------------------------------------------------
-
-
-def episodes_by_step(records: list[dict], policy: str,
-                     default: int | None) -> dict[int, dict[int, int]]:
-    """step -> seed -> number of evaluation episodes, the last record of a step winning as in
-    ``scores_by_step``; ``default`` (the config's ``run.eval_episodes``) where a record lacks
-    ``episode_scores``."""
-    table: dict[int, dict[int, int]] = {}
-    for record in records:
-        if record["policy"] == policy:
-            count = len(record["episode_scores"]) if "episode_scores" in record else default
-            table.setdefault(int(record["step"]), {})[int(record["seed"])] = count
-    return table
 
 
 def read_run(logdir: pathlib.Path) -> Run | None:
@@ -134,13 +120,6 @@ def complete_steps(run: Run) -> list[int]:
     yet would mix seeds and bias the statistic towards the faster ones."""
     return sorted(step for step, per_seed in run.scores.items()
                   if set(run.seeds) <= set(per_seed))
-
-
-def standard_error(values: list[float]) -> float:
-    """Standard error of the mean over seeds (ddof=1); 0 for a single seed."""
-    if len(values) < 2:
-        return 0.0
-    return statistics.stdev(values) / math.sqrt(len(values))
 
 
 def curve(run: Run) -> tuple[list[int], list[float], list[float]]:
@@ -298,10 +277,6 @@ def child_command(env: str, method: str, seeds: str, logdir: pathlib.Path, steps
     return command + list(passthrough)
 
 
-def is_noise(line: str) -> bool:
-    return any(word in line.lower() for word in NOISE)
-
-
 def run_method(method: str, command: list[str]) -> int:
     """Run one method's training command, streaming its output; its exit code."""
     # Unbuffered, so progress lines arrive as they are printed and not at exit.
@@ -309,8 +284,7 @@ def run_method(method: str, command: list[str]) -> int:
     with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                           bufsize=1, env=env) as process:
         for line in process.stdout:
-            if not is_noise(line):
-                print(f"[{method}] {line.rstrip()}", flush=True)
+            print(f"[{method}] {line.rstrip()}", flush=True)
     return process.returncode
 
 

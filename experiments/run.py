@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import pathlib
 import sys
 import types
@@ -36,6 +37,7 @@ from typing import Any
 import yaml
 
 from envs_mjx import registry
+from scaffolder_jax import checkpoint as checkpoint_lib
 from scaffolder_jax import config as agent_config_lib
 from scaffolder_jax.loop import RunConfig
 
@@ -58,8 +60,8 @@ BLOCKS: dict[str, dict[str, Any]] = {
     "wide": {"run.num_envs": 256},
 }
 # Fields that may change between the original command and a resume of it.
-RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.eval_every", "run.video",
-                     "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
+RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.save_every_steps", "run.eval_every",
+                     "run.video", "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
                      "run.devices", "run.env_devices", "agent.budget", "logdir",
                      # scan unrolling changes how an update compiles, not what it computes
                      "agent.rssm.unroll", "agent.imag_unroll")
@@ -106,6 +108,14 @@ def _parse_int(text: str) -> int:
     if not value.is_integer():
         raise ValueError(f"{text!r} is not an integer")
     return int(value)
+
+
+def _count_flag(text: str) -> int:
+    """An argparse type for the integer flags: argparse names the flag, this says what is valid."""
+    try:
+        return _parse_int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer (e.g. 50000 or 5e4)") from None
 
 
 def parse_typed(text: str, hint):
@@ -293,8 +303,8 @@ def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
     """A logdir with checkpoints may only be resumed with the same config (up to
     ``RESUMABLE_CHANGES``)."""
     path = logdir / "config.yaml"
-    if not path.exists() or not (logdir / "checkpoints").exists():
-        return
+    if not path.exists() or not checkpoint_lib.finished_steps(logdir / "checkpoints"):
+        return  # nothing to resume: a run killed before its first checkpoint starts over
     old = _flatten(yaml.safe_load(path.read_text()) or {})
     new = _flatten(to_plain(experiment))
     changed = sorted(k for k in set(old) | set(new)
@@ -321,14 +331,25 @@ def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
 # --------------------------------------------------------------------------------------------
 
 
+def run_settings_help() -> str:
+    """One line per ``RunConfig`` field: name, fallback default, meaning and unit."""
+    lines = []
+    for field in dataclasses.fields(RunConfig):
+        default = field.default
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else f"{default}"
+        lines.append(f"  {field.name} (default {shown}): {field.metadata.get('help', '')}")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     envs, methods = registry.list_envs(), list(agent_config_lib.METHODS)
     sizes, blocks = list(agent_config_lib.SIZES), list(BLOCKS)
     epilog = (f"envs: {', '.join(envs)}\nmethods: {', '.join(methods)}\n"
               f"sizes: {', '.join(sizes)}\nconfig blocks: {', '.join(blocks)}\n"
               "dotted overrides: --run.<field>=V, --agent.<group>.<field>=V, --task.<field>=V "
-              "(see the dataclasses in scaffolder_jax/loop.py, scaffolder_jax/config.py and the "
-              "env's Config)")
+              "(the agent's fields: the dataclasses in scaffolder_jax/config.py; a task's: its "
+              "Config; a run's defaults come from the task, the values below are the fallbacks)"
+              "\n\nrun settings (--run.<field>=V):\n" + run_settings_help())
     parser = argparse.ArgumentParser(
         prog="python -m experiments.run", description="Train one method on one task.",
         epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -339,11 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--size", choices=sizes, metavar="SIZE",
                         help="model size (default: the task's)")
     parser.add_argument("--seeds", help="number of seeds (4 = seeds 0..3) or a list (0,3,7)")
-    parser.add_argument("--devices", type=_parse_int,
+    parser.add_argument("--devices", type=_count_flag,
                         help="devices to shard the seeds over (default: all visible; the seed "
                              "count must divide evenly over them)")
-    parser.add_argument("--steps", type=_parse_int, help="env-step budget (default: the task's)")
-    parser.add_argument("--eval_every", type=_parse_int, help="env steps between evaluations")
+    parser.add_argument("--steps", type=_count_flag, help="env-step budget (default: the task's)")
+    parser.add_argument("--eval_every", type=_count_flag, help="env steps between evaluations")
     parser.add_argument("--logdir", help="output folder (default logs/<env>/<method>-<size>); "
                                          "rerunning with the same one resumes")
     parser.add_argument("--configs", default="", help="comma-separated config blocks")
@@ -376,16 +397,43 @@ def parse_args(argv: list[str]) -> Experiment:
 
 
 def build(experiment: Experiment):
-    """The loop's ``Setup`` for a resolved experiment (env, agent, schedule)."""
+    """The loop's ``Setup`` for a resolved experiment (env, agent, schedule). A task or run
+    setting that the task or the schedule refuses, and missing asset files, are UsageErrors."""
     import envs_mjx
+    from envs_mjx.assets import AssetError
     from scaffolder_jax import loop
     from scaffolder_jax.agent import Agent
 
-    task = envs_mjx.make(experiment.env, **{
-        f.name: getattr(experiment.task, f.name) for f in dataclasses.fields(experiment.task)})
+    settings = {f.name: getattr(experiment.task, f.name)
+                for f in dataclasses.fields(experiment.task)}
+    try:
+        task = envs_mjx.make(experiment.env, **settings)
+    except AssetError as error:
+        raise UsageError(f"the {experiment.env} task's asset files: {error}") from None
+    except ValueError as error:  # the task's own check of its Config
+        raise UsageError(f"a --task.<field> setting of {experiment.env}: {error} (its "
+                         f"settings: {', '.join(f'{k}={v}' for k, v in settings.items())})"
+                         ) from None
     agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
-    return loop.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
-                           experiment.agent.batch_length)
+    try:
+        return loop.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
+                               experiment.agent.batch_length)
+    except ValueError as error:  # the schedule's check of the run settings (e.g. the budget)
+        raise UsageError(f"the run settings (--steps, --run.*): {error}") from None
+
+
+def check_logdir(logdir: pathlib.Path) -> None:
+    """The logdir must be a folder this process can create and write."""
+    if logdir.exists() and not logdir.is_dir():
+        raise UsageError(f"--logdir={logdir} is a file, not a folder; choose another --logdir")
+    try:
+        logdir.mkdir(parents=True, exist_ok=True)
+        probe = logdir / f".write_test_{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        raise UsageError(f"--logdir={logdir} cannot be written ({error.strerror or error}); "
+                         f"choose a folder you can write") from None
 
 
 def compile_cache_dir(flag: str | None, environ, already_set: str | None) -> pathlib.Path | None:
@@ -408,8 +456,6 @@ def prepare(experiment: Experiment, argv: list[str]):
     resume check, the setup, ``<logdir>/config.yaml``. Returns the setup, or None after
     printing the error where the input is bad (exit code 2). Other commands that train the one
     way (experiments/td_lambda.py) start here too."""
-    import os
-
     import jax
 
     from scaffolder_jax import distributed
@@ -420,19 +466,22 @@ def prepare(experiment: Experiment, argv: list[str]):
         jax.config.update("jax_compilation_cache_dir", str(cache))
     logdir = pathlib.Path(experiment.logdir)
     try:
+        if distributed.is_main_process():
+            check_logdir(logdir)
         check_resume_config(logdir, experiment)
         setup = build(experiment)
     except (UsageError, distributed.DeviceLayoutError) as error:
         print(f"error: {error}", file=sys.stderr)
         return None
     if distributed.is_main_process():
-        logdir.mkdir(parents=True, exist_ok=True)
         (logdir / "config.yaml").write_text(yaml.safe_dump(to_plain(experiment),
                                                            sort_keys=False))
     return setup
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit codes: 0 done, 2 bad input (one message, no traceback), 128 + the signal number
+    after SIGINT (130) or SIGTERM (143) stopped the run with a checkpoint."""
     from scaffolder_jax import distributed
 
     distributed.initialize()  # several hosts: join them before anything touches a device
@@ -443,7 +492,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from scaffolder_jax import loop
 
-    loop.train(setup, pathlib.Path(experiment.logdir))
+    try:
+        loop.train(setup, pathlib.Path(experiment.logdir))
+    except loop.RunStopped as stopped:   # already reported by the loop's logger
+        return stopped.exit_code
+    except checkpoint_lib.CheckpointError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

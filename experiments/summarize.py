@@ -2,13 +2,16 @@
 
     python -m experiments.summarize LOGDIR [LOGDIR ...] [--policy=target]
 
-Each LOGDIR is one ``experiments.run`` output folder. Its label is the method named in its
+Each LOGDIR is one ``experiments.run`` output folder, or a folder whose subfolders are (a
+folder with neither is an error, exit code 2). A run's label is the method named in its
 ``config.yaml`` (the folder's name where that is missing). Printed as markdown:
 
+- runs: each run's env, model size, seeds and evaluation episodes per seed;
 - scores: one row per evaluation step, one column per run: the mean over seeds of each seed's
-  mean episode score, the standard deviation over seeds and the number of seeds, for
-  ``--policy`` (``target``, what the method deploys; ``explore``, its privileged policy where
-  it has one). Only steps every seed of a run has reached are shown for that run.
+  mean episode score, the standard error over seeds (sample standard deviation / sqrt(n)) and
+  the number of seeds, for ``--policy`` (``target``, what the method deploys; ``explore``, its
+  privileged policy where it has one). Only steps every seed of a run has reached are shown
+  for that run.
 - speed: the env steps and updates reached, and the median over training chunks of env
   steps/s and updates/s per seed (``perf/*`` in ``metrics.jsonl``; the chunks run all seeds at
   once, so the aggregate is that times the seed count).
@@ -25,6 +28,8 @@ import sys
 
 import yaml
 
+from scaffolder_jax.logger import standard_error
+
 
 def read_jsonl(path: pathlib.Path) -> list[dict]:
     if not path.exists():
@@ -32,13 +37,46 @@ def read_jsonl(path: pathlib.Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def read_config(logdir: pathlib.Path) -> dict:
+    path = logdir / "config.yaml"
+    return (yaml.safe_load(path.read_text()) or {}) if path.exists() else {}
+
+
 def run_label(logdir: pathlib.Path) -> str:
-    config_path = logdir / "config.yaml"
-    if config_path.exists():
-        method = (yaml.safe_load(config_path.read_text()) or {}).get("method")
-        if method:
-            return str(method)
-    return logdir.name
+    return str(read_config(logdir).get("method") or logdir.name)
+
+
+def is_run(folder: pathlib.Path) -> bool:
+    return any((folder / name).is_file() for name in ("config.yaml", "scores.jsonl"))
+
+
+def find_runs(folders: list[pathlib.Path]) -> list[pathlib.Path]:
+    """Each folder that is a run, or else its subfolders that are; FileNotFoundError naming a
+    folder that is neither."""
+    runs = []
+    for folder in folders:
+        if not folder.is_dir():
+            raise FileNotFoundError(f"no run folder at {folder}")
+        found = [folder] if is_run(folder) else sorted(
+            child for child in folder.iterdir() if child.is_dir() and is_run(child))
+        if not found:
+            raise FileNotFoundError(f"{folder} holds no run (no config.yaml or scores.jsonl in "
+                                    f"it or its subfolders)")
+        runs += found
+    return runs
+
+
+def episodes_by_step(records: list[dict], policy: str,
+                     default: int | None) -> dict[int, dict[int, int]]:
+    """step -> seed -> number of evaluation episodes, the last record of a step winning as in
+    ``scores_by_step``; ``default`` (the config's ``run.eval_episodes``) where a record lacks
+    ``episode_scores``."""
+    table: dict[int, dict[int, int]] = {}
+    for record in records:
+        if record["policy"] == policy:
+            count = len(record["episode_scores"]) if "episode_scores" in record else default
+            table.setdefault(int(record["step"]), {})[int(record["seed"])] = count
+    return table
 
 
 def scores_by_step(records: list[dict], policy: str) -> dict[int, dict[int, float]]:
@@ -52,10 +90,9 @@ def scores_by_step(records: list[dict], policy: str) -> dict[int, dict[int, floa
 
 
 def score_summary(per_seed: dict[int, float]) -> tuple[float, float, int]:
-    """(mean, standard deviation over seeds, number of seeds); the deviation of one seed is 0."""
+    """(mean, standard error over seeds, number of seeds); the error of one seed is 0."""
     values = list(per_seed.values())
-    spread = statistics.pstdev(values) if len(values) > 1 else 0.0
-    return statistics.fmean(values), spread, len(values)
+    return statistics.fmean(values), standard_error(values), len(values)
 
 
 def speed_summary(metrics: list[dict]) -> dict:
@@ -94,6 +131,27 @@ def scores_table(runs: dict[str, dict[int, dict[int, float]]]) -> str:
     return "\n".join(lines)
 
 
+def describe_run(logdir: pathlib.Path, records: list[dict], policy: str) -> dict:
+    """The run's env, size, seeds and evaluation episodes per seed (from its config, and from
+    its records where the config does not say)."""
+    config = read_config(logdir)
+    run = config.get("run") or {}
+    counts = {n for per_seed in episodes_by_step(records, policy, run.get("eval_episodes"))
+              .values() for n in per_seed.values() if n is not None}
+    seeds = run.get("seeds") or sorted({int(r["seed"]) for r in records})
+    return {"env": config.get("env", "-"), "size": config.get("size", "-"),
+            "seeds": len(seeds), "episodes": "/".join(map(str, sorted(counts))) or "-"}
+
+
+def runs_table(described: dict[str, dict]) -> str:
+    lines = ["| run | env | size | seeds | episodes per evaluation and seed |",
+             "|---|---|---|---|---|"]
+    for label, run in described.items():
+        lines.append(f"| {label} | {run['env']} | {run['size']} | {run['seeds']} | "
+                     f"{run['episodes']} |")
+    return "\n".join(lines)
+
+
 def speed_table(speeds: dict[str, dict]) -> str:
     lines = ["| run | env steps | updates | env steps/s per seed | updates/s per seed |",
              "|---|---|---|---|---|"]
@@ -106,17 +164,18 @@ def speed_table(speeds: dict[str, dict]) -> str:
 
 
 def summarize(logdirs: list[pathlib.Path], policy: str = "target") -> str:
-    scores, speeds = {}, {}
-    for logdir in logdirs:
-        if not logdir.is_dir():
-            raise FileNotFoundError(f"no run folder at {logdir}")
+    scores, speeds, described = {}, {}, {}
+    for logdir in find_runs(logdirs):
         label = run_label(logdir)
         if label in scores:
             label = f"{label} ({logdir.name})"
-        scores[label] = scores_by_step(read_jsonl(logdir / "scores.jsonl"), policy)
+        records = read_jsonl(logdir / "scores.jsonl")
+        scores[label] = scores_by_step(records, policy)
         speeds[label] = speed_summary(read_jsonl(logdir / "metrics.jsonl"))
-    return (f"scores ({policy} policy: mean ± std over seeds)\n\n{scores_table(scores)}\n\n"
-            f"speed\n\n{speed_table(speeds)}")
+        described[label] = describe_run(logdir, records, policy)
+    return (f"runs\n\n{runs_table(described)}\n\n"
+            f"scores ({policy} policy: mean ± standard error over seeds)\n\n"
+            f"{scores_table(scores)}\n\nspeed\n\n{speed_table(speeds)}")
 
 
 def main(argv=None) -> int:

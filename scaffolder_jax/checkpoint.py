@@ -8,7 +8,7 @@ We keep the newest ``keep`` (default 2) and save synchronously, so a save return
 checkpoint is complete (the run state is donated to the next chunk right after a save). A kill
 while orbax deletes an old checkpoint can leave a half-deleted old step; opening the directory
 again prunes it, and ``restore_latest`` falls back to an older checkpoint if the newest does not
-load.
+load. Opening the directory also removes the temporary directories of saves a kill cut short.
 
 Sharded states (several devices) are saved shard by shard and restored into the shardings of the
 restore target (``loop.abstract_run_state`` carries the run's), so a run can resume on another
@@ -28,6 +28,39 @@ import shutil
 import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
+
+
+TEMPORARY_MARKER = ".orbax-checkpoint-tmp"   # in the names of orbax's unfinished saves
+
+
+class CheckpointError(Exception):
+    """No checkpoint of a run could be read: the message says which and why."""
+
+
+def finished_steps(directory: str | pathlib.Path) -> list[int]:
+    """The steps of the finished checkpoints under ``directory`` (orbax renames a save's
+    temporary directory to the bare step once it is complete), without opening orbax."""
+    directory = pathlib.Path(directory)
+    if not directory.is_dir():
+        return []
+    return sorted(int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def remove_unfinished(directory: str | pathlib.Path) -> list[str]:
+    """Delete the temporary directories of saves that never finished; return their names."""
+    directory = pathlib.Path(directory)
+    removed = [p for p in directory.glob(f"*{TEMPORARY_MARKER}*") if p.is_dir()]
+    for path in removed:
+        shutil.rmtree(path, ignore_errors=True)
+    return [p.name for p in removed]
+
+
+def first_line(error: BaseException, limit: int = 160) -> str:
+    """``Type: the error's first line``, cut to ``limit`` characters (tensorstore errors run to
+    dozens of lines)."""
+    text = (str(error).strip().splitlines() or [""])[0]
+    text = text if len(text) <= limit else text[:limit - 3] + "..."
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 def abstract_like(tree, sharding: jax.sharding.Sharding | None = None):
@@ -72,6 +105,7 @@ class Checkpointer:
         if keep < 1:
             raise ValueError(f"keep must be >= 1 checkpoint, got {keep}")
         self.directory = pathlib.Path(directory).absolute()
+        remove_unfinished(self.directory)
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                                enable_async_checkpointing=False)
         self._manager = ocp.CheckpointManager(self.directory, options=options)
@@ -103,17 +137,23 @@ class Checkpointer:
         self._manager.wait_until_finished()
 
     def restore_latest(self, abstract_state, log=print):
-        """The newest checkpoint that loads, falling back to older ones (reported via
-        ``log``) if the newest cannot be read; raises if none loads."""
-        errors = []
+        """The newest checkpoint that loads, falling back to older ones; each that fails is
+        reported via ``log`` in one line. Raises :class:`CheckpointError` if none loads."""
+        failures = []
         for step in reversed(self.all_steps()):
             try:
-                return step, self.restore(abstract_state, step)
+                state = self.restore(abstract_state, step)
             except Exception as error:  # noqa: BLE001 - any read failure: try an older one
-                errors.append(f"step {step}: {type(error).__name__}: {error}")
-                log(f"warning: checkpoint at step {step} failed to load ({error}); trying an "
-                    f"older one")
-        raise FileNotFoundError(f"no loadable checkpoint in {self.directory}: {errors}")
+                failures.append((step, first_line(error)))
+                continue
+            for bad, why in failures:
+                log(f"warning: the checkpoint {self.directory / str(bad)} could not be read "
+                    f"({why}); resuming from the one at step {step} instead")
+            return step, state
+        raise CheckpointError(
+            f"no checkpoint in {self.directory} could be read ("
+            + "; ".join(f"step {bad}: {why}" for bad, why in failures) + "); move the "
+            f"folder away to start the run over, or restore it from a backup")
 
     def restore(self, abstract_state, step: int | None = None):
         """The checkpoint at ``step`` (default: the newest), shaped like ``abstract_state``

@@ -17,6 +17,25 @@ from typing import Any
 # Leaves of the config tree
 # --------------------------------------------------------------------------------------------
 
+# A field's valid range: (test, what it means). Configs check themselves in ``__post_init__``,
+# so a construction, a ``dataclasses.replace`` and a command-line override are all checked.
+AT_LEAST_1 = (lambda v: v >= 1, "an integer >= 1")
+POSITIVE = (lambda v: v > 0, "> 0")
+NON_NEGATIVE = (lambda v: v >= 0, ">= 0")
+FRACTION = (lambda v: 0 <= v <= 1, "in [0, 1]")
+OPEN_FRACTION = (lambda v: 0 <= v < 1, "in [0, 1)")
+
+
+def check_ranges(node, rules: dict) -> None:
+    """Raise ValueError naming the first field of ``node`` outside its rule's range. A value
+    that is not a number (or a bool where a number is wanted) fails too; NaN fails every rule."""
+    for name, (valid, meaning) in rules.items():
+        value = getattr(node, name)
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not number or not valid(value):
+            raise ValueError(f"invalid config: {name} must be {meaning}, got {value!r}")
+
+
 
 def validate_unroll(name: str, value) -> None:
     """A ``lax.scan`` unroll factor: a plain integer >= 1 (1 = one step per loop iteration).
@@ -51,6 +70,9 @@ class RSSMConfig:
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
         validate_unroll("rssm.unroll", self.unroll)
+        check_ranges(self, {"deter": AT_LEAST_1, "units": AT_LEAST_1, "stoch": AT_LEAST_1,
+                            "classes": AT_LEAST_1, "unimix": OPEN_FRACTION,
+                            "action_clip": POSITIVE})
         if not isinstance(self.hoist_weight_grads, bool):
             raise ValueError(f"invalid config: rssm.hoist_weight_grads must be true or false, "
                              f"got {self.hoist_weight_grads!r}")
@@ -64,6 +86,10 @@ class EncoderConfig:
     minres: int = 4
     symlog_inputs: bool = True
 
+    def __post_init__(self):
+        check_ranges(self, {"mlp_layers": NON_NEGATIVE, "mlp_units": AT_LEAST_1,
+                            "cnn_depth": AT_LEAST_1, "minres": AT_LEAST_1})
+
 
 @dataclasses.dataclass(frozen=True)
 class DecoderConfig:
@@ -71,6 +97,10 @@ class DecoderConfig:
     mlp_units: int = 1024
     cnn_depth: int = 96
     minres: int = 4
+
+    def __post_init__(self):
+        check_ranges(self, {"mlp_layers": NON_NEGATIVE, "mlp_units": AT_LEAST_1,
+                            "cnn_depth": AT_LEAST_1, "minres": AT_LEAST_1})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +112,10 @@ class HeadConfig:
     norm: bool = True
     outscale: float = 1.0
     bins: int = 255
+
+    def __post_init__(self):
+        check_ranges(self, {"layers": NON_NEGATIVE, "units": AT_LEAST_1,
+                            "outscale": NON_NEGATIVE, "bins": (lambda v: v >= 2, ">= 2")})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +130,14 @@ class ActorConfig:
     # "auto": backprop for continuous actions, reinforce for discrete ones (spec §3.4).
     grad: str = "auto"
 
+    def __post_init__(self):
+        check_ranges(self, {"layers": NON_NEGATIVE, "units": AT_LEAST_1, "outscale": NON_NEGATIVE,
+                            "minstd": POSITIVE, "maxstd": POSITIVE, "unimix": OPEN_FRACTION,
+                            "entropy": NON_NEGATIVE})
+        if self.maxstd < self.minstd:
+            raise ValueError(f"invalid config: maxstd ({self.maxstd}) must be >= minstd "
+                             f"({self.minstd})")
+
 
 @dataclasses.dataclass(frozen=True)
 class CriticConfig:
@@ -107,12 +149,21 @@ class CriticConfig:
     slow_fraction: float = 0.02
     slow_update_every: int = 1
 
+    def __post_init__(self):
+        check_ranges(self, {"layers": NON_NEGATIVE, "units": AT_LEAST_1, "outscale": NON_NEGATIVE,
+                            "bins": (lambda v: v >= 2, ">= 2"), "slowreg": NON_NEGATIVE,
+                            "slow_fraction": (lambda v: 0 < v <= 1, "in (0, 1]"),
+                            "slow_update_every": AT_LEAST_1})
+
 
 @dataclasses.dataclass(frozen=True)
 class OptConfig:
     lr: float = 1e-4
     eps: float = 1e-8
     clip: float = 1000.0
+
+    def __post_init__(self):
+        check_ranges(self, {"lr": POSITIVE, "eps": POSITIVE, "clip": POSITIVE})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +178,9 @@ class LossScales:
     actor: float = 1.0
     critic: float = 1.0
 
+    def __post_init__(self):
+        check_ranges(self, {f.name: NON_NEGATIVE for f in dataclasses.fields(self)})
+
 
 @dataclasses.dataclass(frozen=True)
 class RetNormConfig:
@@ -134,6 +188,14 @@ class RetNormConfig:
     max: float = 1.0
     perclo: float = 5.0
     perchi: float = 95.0
+
+    def __post_init__(self):
+        check_ranges(self, {"decay": OPEN_FRACTION, "max": POSITIVE,
+                            "perclo": (lambda v: 0 <= v <= 100, "in [0, 100]"),
+                            "perchi": (lambda v: 0 <= v <= 100, "in [0, 100]")})
+        if self.perclo >= self.perchi:
+            raise ValueError(f"invalid config: perclo ({self.perclo}) must be below perchi "
+                             f"({self.perchi})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -364,6 +426,14 @@ class AgentConfig:
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
         validate_unroll("imag_unroll", self.imag_unroll)
+        check_ranges(self, {"dyn_free": NON_NEGATIVE, "rep_free": NON_NEGATIVE,
+                            "horizon": AT_LEAST_1, "return_lambda": FRACTION,
+                            "imag_horizon": AT_LEAST_1, "batch_size": AT_LEAST_1,
+                            "batch_length": (lambda v: v >= 2, "an integer >= 2"),
+                            "budget": AT_LEAST_1})
+        if self.precision not in ("bfloat16", "float32"):
+            raise ValueError(f"invalid config: precision must be 'bfloat16' or 'float32', got "
+                             f"{self.precision!r}")
 
     @property
     def discount(self) -> float:

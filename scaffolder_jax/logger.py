@@ -8,10 +8,13 @@ Files under the logdir:
 - ``tb/seed_<k>/`` and ``tb/mean/``: TensorBoard events per seed and averaged over seeds.
 - ``videos/<policy>_<step>.gif``: evaluation videos (GIF: needs only Pillow).
 
-On resume the jsonl files are cut back to the checkpoint's step so that steps recomputed after
-the restore are not logged twice. TensorBoard's event files are append-only: each writer then
-starts a new file that opens with a purge marker (a session start at the checkpoint's step + 1),
-and TensorBoard hides every older event from that step on.
+On resume the jsonl files are cut back to the checkpoint's step (a line a kill left half
+written goes too) and later videos are deleted, so that steps recomputed after the restore are
+not logged twice. TensorBoard's event files are append-only: each writer then starts a new file
+that opens with a purge marker (a restart marker at the checkpoint's step + 1), and TensorBoard
+hides every older event from that step on. A run that starts from step 0 removes everything an
+earlier attempt logged. Writers open on their first scalar, so a run stopped before it logs
+anything leaves no event file.
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import shutil
+import statistics
 import sys
 import time
 import uuid
@@ -40,16 +45,41 @@ def _jsonable(value):
     return value
 
 
+def _step_of(line: str) -> int | None:
+    """The ``step`` of one jsonl line, or None for a line that does not parse (the last line
+    of a file whose writer was killed mid-write)."""
+    try:
+        return json.loads(line)["step"]
+    except (json.JSONDecodeError, KeyError, TypeError):
+        return None
+
+
 def truncate_jsonl(path: pathlib.Path, max_step: int) -> int:
-    """Drop lines whose ``step`` is above ``max_step``; return how many were dropped."""
+    """Drop lines whose ``step`` is above ``max_step``, and lines that do not parse; return how
+    many were dropped."""
     if not path.exists():
         return 0
-    lines = path.read_text().splitlines()
-    kept = [line for line in lines if line.strip() and json.loads(line)["step"] <= max_step]
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    kept = [line for line in lines if (step := _step_of(line)) is not None and step <= max_step]
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text("".join(line + "\n" for line in kept))
     tmp.replace(path)
     return len(lines) - len(kept)
+
+
+def video_step(path: pathlib.Path) -> int | None:
+    """The env step in a video's name (``<name>_<step>.gif``), or None for other files."""
+    stem = path.stem.rsplit("_", 1)
+    return int(stem[1]) if len(stem) == 2 and stem[1].isdigit() else None
+
+
+def standard_error(values) -> float:
+    """The standard error of a mean: the sample standard deviation (ddof=1) over sqrt(n); 0
+    for a single value."""
+    values = [float(v) for v in values]
+    if len(values) < 2:
+        return 0.0
+    return statistics.stdev(values) / math.sqrt(len(values))
 
 
 def read_jsonl(path: str | pathlib.Path) -> list[dict]:
@@ -63,9 +93,9 @@ class Logger:
         self.logdir.mkdir(parents=True, exist_ok=True)
         self.seeds = tuple(seeds)
         self.stream = stream
+        self.tensorboard = tensorboard
         self._writers = {}
-        if tensorboard:
-            self._writers = self._open_writers()
+        self._purge_from: int | None = None
 
     def _open_writers(self, purge_from: int | None = None) -> dict:
         """One SummaryWriter per seed and one for the mean. ``purge_from``: TensorBoard hides
@@ -83,15 +113,33 @@ class Logger:
 
     # -- resume ---------------------------------------------------------------------------
 
+    def _remove_empty_event_files(self) -> None:
+        """A writer killed before its first flush leaves a zero-byte event file."""
+        for path in (self.logdir / "tb").rglob("events.out.tfevents.*"):
+            if path.is_file() and path.stat().st_size == 0:
+                path.unlink()
+
     def truncate_after(self, step: int) -> None:
         """Forget everything logged after ``step`` (the checkpoint a run resumes from)."""
         for name in ("metrics.jsonl", "scores.jsonl"):
             dropped = truncate_jsonl(self.logdir / name, step)
             if dropped:
                 self.print(f"resume: dropped {dropped} line(s) of {name} after step {step}")
-        if self._writers:
-            self.close()
-            self._writers = self._open_writers(purge_from=step + 1)
+        for path in sorted((self.logdir / "videos").glob("*.gif")):
+            if (video := video_step(path)) is not None and video > step:
+                path.unlink()
+        self._remove_empty_event_files()
+        self.close()
+        self._purge_from = step + 1   # the next writers hide older events from here on
+
+    def start_over(self) -> None:
+        """Remove what an earlier attempt at this run logged before it had a checkpoint."""
+        self.close()
+        for name in ("metrics.jsonl", "scores.jsonl"):
+            (self.logdir / name).unlink(missing_ok=True)
+        for folder in ("tb", "videos"):
+            shutil.rmtree(self.logdir / folder, ignore_errors=True)
+        self._purge_from = None
 
     # -- records --------------------------------------------------------------------------
 
@@ -101,8 +149,10 @@ class Logger:
                 f.write(json.dumps({k: _jsonable(v) for k, v in record.items()}) + "\n")
 
     def _scalars(self, step: int, per_seed: list[dict], prefix: str = "") -> None:
-        if not self._writers:
+        if not self.tensorboard:
             return
+        if not self._writers:
+            self._writers = self._open_writers(self._purge_from)
         for seed, values in zip(self.seeds, per_seed):
             for key, value in values.items():
                 self._writers[f"seed_{seed}"].add_scalar(prefix + key, float(value), step)
@@ -116,6 +166,7 @@ class Logger:
         self._append("metrics.jsonl", [{"step": step, "seed": seed, **values}
                                        for seed, values in zip(self.seeds, per_seed)])
         self._scalars(step, per_seed)
+        self.flush()  # a chunk's events on disk: a kill loses nothing already logged
 
     def write_scores(self, step: int, policy: str, per_seed: list[dict]) -> None:
         """``per_seed[k]``: ``{"score": (E,), "return": (E,), "length": (E,)}`` per episode."""
@@ -157,10 +208,13 @@ class Logger:
 
 
 def progress_line(step: int, budget: int, updates: int, env_rate: float, update_rate: float,
-                  extra: dict | None = None) -> str:
-    """``step 12,000/250,000 (4.8%) | updates 5,000 | 1,234 env steps/s | 456 updates/s``."""
+                  num_seeds: int = 1, extra: dict | None = None) -> str:
+    """``step 12,000/250,000 (4.8%) | updates 5,000 per seed | 1,234 env steps/s per seed
+    (4,936 total) | 456.0 updates/s per seed``: every seed steps and updates in lockstep, so a
+    seed's rate times the seed count is the run's."""
     parts = [f"step {step:,}/{budget:,} ({100.0 * step / max(budget, 1):.1f}%)",
-             f"updates {updates:,}", f"{env_rate:,.0f} env steps/s",
-             f"{update_rate:,.1f} updates/s"]
+             f"updates {updates:,} per seed", f"{env_rate:,.0f} env steps/s per seed"
+             + (f" ({env_rate * num_seeds:,.0f} total)" if num_seeds > 1 else ""),
+             f"{update_rate:,.1f} updates/s per seed"]
     parts += [f"{key} {value}" for key, value in (extra or {}).items()]
     return " | ".join(parts)

@@ -41,11 +41,16 @@ Timing chunks without the CLI (benchmarks)::
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import fractions
 import functools
 import math
+import os
 import pathlib
+import signal
+import sys
+import threading
 import time
 from typing import Any, Callable
 
@@ -59,7 +64,8 @@ from envs_mjx import core
 from scaffolder_jax import distributed
 from scaffolder_jax import replay as replay_lib
 from scaffolder_jax.checkpoint import Checkpointer
-from scaffolder_jax.logger import Logger, progress_line
+from scaffolder_jax.config import AT_LEAST_1, NON_NEGATIVE, POSITIVE, check_ranges
+from scaffolder_jax.logger import Logger, progress_line, standard_error
 
 COUNTERS = ("env_steps", "updates", "prefill_steps", "explore_steps", "target_steps",
             "explore_episodes", "target_episodes", "nonfinite", "nonfinite_streak",
@@ -72,27 +78,52 @@ POLICIES = ("explore", "target")
 # --------------------------------------------------------------------------------------------
 
 
+def _setting(default, meaning: str):
+    """A run setting with what it means (and its unit): ``--help`` lists them."""
+    return dataclasses.field(default=default, metadata={"help": meaning})
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     """Run-level settings (the task's values from ``config.TASK_SETTINGS`` by default)."""
 
-    steps: int = 250_000                 # budget: every collected env step, prefill included
-    num_envs: int = 4
-    train_ratio: float = 512.0           # replayed steps per env step
-    replay_size: int = 1_000_000         # windows (= steps) over all envs; capped by the budget
-    expl_until: int = 0                  # pi+ collects everywhere before this many env steps
-    eval_every: int = 15_000             # env steps between evaluations
-    eval_episodes: int = 15
-    eval_initial: bool = True            # evaluate once before training
-    save_every: float = 900.0            # seconds between checkpoints (and one at the end)
-    chunk_steps: int = 4096              # env steps per jitted chunk (whole iterations)
-    max_nonfinite_streak: int = 10       # stop after this many consecutive non-finite updates
-    seeds: tuple[int, ...] = (0,)
-    video: bool = True                   # evaluation videos where the env can render
-    video_fps: int = 20
-    memory_fraction: float = 0.9         # share of device memory the run may plan to use
-    devices: int = 0                     # devices to spread the seeds over (0: all visible)
-    env_devices: int = 1                 # devices each seed's envs and replay are split over
+    steps: int = _setting(250_000, "budget in env steps per seed (the seeds step together), "
+                                   "prefill included")
+    num_envs: int = _setting(4, "parallel envs per seed")
+    train_ratio: float = _setting(512.0, "replayed steps per env step")
+    replay_size: int = _setting(1_000_000, "replay capacity in steps over all envs, capped by "
+                                           "the budget")
+    expl_until: int = _setting(0, "env steps before which the privileged policy collects "
+                                  "everywhere")
+    eval_every: int = _setting(15_000, "env steps between evaluations")
+    eval_episodes: int = _setting(15, "episodes per evaluation and seed")
+    eval_initial: bool = _setting(True, "evaluate once before training")
+    save_every: float = _setting(900.0, "seconds between checkpoints (0: no time cadence); "
+                                        "one is also written after the first chunk, at a stop "
+                                        "and at the end")
+    save_every_steps: int = _setting(0, "env steps between checkpoints (0: no step cadence)")
+    chunk_steps: int = _setting(4096, "env steps per jitted chunk (whole iterations)")
+    max_nonfinite_streak: int = _setting(10, "stop after this many consecutive non-finite "
+                                             "updates (0: never stop)")
+    seeds: tuple[int, ...] = _setting((0,), "seeds, trained together (vmapped)")
+    video: bool = _setting(True, "evaluation videos where the env renders")
+    video_fps: int = _setting(20, "frames per second of the videos")
+    memory_fraction: float = _setting(0.9, "share of device memory the run may plan to use")
+    devices: int = _setting(0, "devices to spread the seeds over (0: all visible)")
+    env_devices: int = _setting(1, "devices each seed's envs and replay are split over")
+
+    def __post_init__(self):  # every construction, dataclasses.replace and override included
+        check_ranges(self, {
+            "steps": AT_LEAST_1, "num_envs": AT_LEAST_1, "train_ratio": POSITIVE,
+            "replay_size": AT_LEAST_1, "expl_until": NON_NEGATIVE, "eval_every": AT_LEAST_1,
+            "eval_episodes": AT_LEAST_1, "save_every": NON_NEGATIVE,
+            "save_every_steps": NON_NEGATIVE, "chunk_steps": AT_LEAST_1,
+            "max_nonfinite_streak": NON_NEGATIVE, "video_fps": AT_LEAST_1,
+            "memory_fraction": (lambda v: 0 < v <= 1, "in (0, 1]"),
+            "devices": NON_NEGATIVE, "env_devices": AT_LEAST_1})
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"invalid config: seeds must be distinct and non-empty, got "
+                             f"{self.seeds}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,9 +154,6 @@ class Schedule:
 def make_schedule(run: RunConfig, batch_size: int, batch_length: int) -> Schedule:
     """K = the smallest number of batched env steps for which N*K*ratio/(B*T) updates is a whole
     number U (spec §5.3: ratio 512, 4 envs -> K=1, U=2; ratio 16 -> K=16, U=1)."""
-    if run.train_ratio <= 0:
-        raise ValueError(f"train_ratio must be > 0 (replayed steps per env step), got "
-                         f"{run.train_ratio}")
     ratio = fractions.Fraction(run.train_ratio).limit_denominator(1000)
     per_batched_step = run.num_envs * ratio / (batch_size * batch_length)
     steps, updates = per_batched_step.denominator, per_batched_step.numerator
@@ -176,11 +204,6 @@ def make_setup(task: core.Env, agent, run: RunConfig, batch_size: int,
     """``task``: an unwrapped env (``envs_mjx.make(name)``); ``agent``: an ``Agent``. The mesh
     comes from ``run.devices``/``run.env_devices`` (``distributed.DeviceLayoutError`` if the
     seeds or envs do not divide evenly over it)."""
-    for name in ("eval_episodes", "eval_every", "num_envs", "chunk_steps"):
-        if getattr(run, name) < 1:
-            raise ValueError(f"run.{name} must be >= 1, got {getattr(run, name)}")
-    if not run.seeds or len(set(run.seeds)) != len(run.seeds):
-        raise ValueError(f"run.seeds must be distinct and non-empty, got {run.seeds}")
     schedule = make_schedule(run, batch_size, batch_length)
     mesh = distributed.make_mesh(run.devices, run.env_devices, len(run.seeds), run.num_envs)
     return Setup(task=task, agent=agent, run=run, schedule=schedule,
@@ -791,6 +814,20 @@ def check_nonfinite(counters: dict, run: RunConfig, logger, previous_total=None)
             f"precision, or set --run.max_nonfinite_streak=0 to never stop.")
 
 
+def evaluation_line(step: int, scores: dict) -> str:
+    """``eval at step 3,000 (15 episodes x 4 seeds): target score 0.400 ± 0.050 (s.e. over
+    seeds)``; ``scores[policy]``: (seeds, episodes) per-episode scores."""
+    seeds, episodes = next(iter(scores.values())).shape
+    parts = []
+    for policy, values in scores.items():
+        per_seed = values.mean(axis=1)
+        spread = f" ± {standard_error(per_seed):.3f}" if seeds > 1 else ""
+        parts.append(f"{policy} score {per_seed.mean():.3f}{spread}")
+    over = f"{episodes} episodes x {seeds} seeds" if seeds > 1 else f"{episodes} episodes"
+    note = " (± s.e. over seeds)" if seeds > 1 else ""
+    return f"eval at step {step:,} ({over}): " + ", ".join(parts) + note
+
+
 def run_evaluation(setup: Setup, compiled: Compiled, state: RunState, logger) -> dict:
     """Evaluate every seed, write scores.jsonl (and a video of seed 0); returns the results."""
     step = int(host_counters(state)["env_steps"][0])
@@ -800,9 +837,7 @@ def run_evaluation(setup: Setup, compiled: Compiled, state: RunState, logger) ->
     for policy, values in results.items():
         per_seed = [{k: v[i] for k, v in values.items()} for i in range(len(setup.run.seeds))]
         logger.write_scores(step, policy, per_seed)
-    summary = {p: float(np.mean(v["score"])) for p, v in results.items()}
-    logger.print(f"eval at step {step:,}: " + ", ".join(
-        f"{p} score {s:.3f}" for p, s in summary.items()))
+    logger.print(evaluation_line(step, {p: np.asarray(v["score"]) for p, v in results.items()}))
     if frames is not None:
         states, visible = frames
         first_seed, first_visible = distributed.addressable(
@@ -815,7 +850,11 @@ def run_evaluation(setup: Setup, compiled: Compiled, state: RunState, logger) ->
 
 def _restore_or_init(setup: Setup, checkpointer, abstract_state, logger,
                      init=None) -> RunState:
+    """The newest readable checkpoint with the logs cut back to its step, or a new run state
+    with the logs of any earlier attempt removed (a run killed before its first checkpoint
+    starts over: nothing it logged may stay)."""
     if checkpointer.latest_step() is None:
+        logger.start_over()
         return init_run_state(setup, init=init)
     step, state = checkpointer.restore_latest(abstract_state, logger.print)
     logger.print(f"resumed from the checkpoint at env step {step:,}")
@@ -852,11 +891,14 @@ def iterations_until(setup: Setup, step: int, target: int) -> int:
 
 def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: int,
                  logger) -> tuple[RunState, dict]:
-    """One chunk of ``num_iters`` iterations, then its metrics and a progress line."""
+    """One chunk of ``num_iters`` iterations, then its metrics and a progress line. The rates
+    time the chunk alone: the executable is fetched and the input state is ready before the
+    clock starts, so neither a compile nor earlier device work is counted."""
     schedule = setup.schedule
-    before = host_counters(state)["nonfinite"]
+    chunk = compiled.chunk
+    before = host_counters(state)["nonfinite"]   # also waits for the state to be computed
     start = time.perf_counter()
-    state, outputs = compiled.chunk(state, np.int32(num_iters))
+    state, outputs = chunk(state, np.int32(num_iters))
     counters = host_counters(state)  # waits for the chunk
     seconds = time.perf_counter() - start
     step = int(counters["env_steps"][0])
@@ -865,7 +907,8 @@ def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: i
     rates = {"perf/env_steps_per_s": env_rate, "perf/updates_per_s": update_rate}
     logger.write_metrics(step, [{**r, **rates} for r in chunk_records(outputs, counters)])
     logger.print(progress_line(step, setup.run.steps, int(counters["updates"][0]), env_rate,
-                               update_rate, {"nonfinite": int(counters["nonfinite"].sum())}))
+                               update_rate, len(setup.run.seeds),
+                               {"nonfinite": int(counters["nonfinite"].sum())}))
     check_nonfinite(counters, setup.run, logger, before)
     return state, counters
 
@@ -878,8 +921,81 @@ def process_logdir(logdir: pathlib.Path) -> pathlib.Path:
     return logdir / f"process_{jax.process_index()}"
 
 
+# --------------------------------------------------------------------------------------------
+# Stopping on a signal, and the checkpoint cadence
+# --------------------------------------------------------------------------------------------
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class RunStopped(Exception):
+    """Training stopped on a signal after checkpointing; ``exit_code`` is 128 + the signal."""
+
+    def __init__(self, signum: int, step: int, logdir: pathlib.Path):
+        name = signal.Signals(signum).name
+        super().__init__(f"stopped by {name} at env step {step:,} with a checkpoint there; "
+                         f"rerun the same command (logdir {logdir}) to resume")
+        self.signum, self.step, self.exit_code = signum, step, 128 + signum
+
+
+class StopRequest:
+    """Remembers the first SIGINT or SIGTERM so that the host loop stops at a chunk boundary: a
+    chunk is one device program and cannot be cut short, and the run state it returns is what
+    the checkpoint needs. A second signal exits at once, saving nothing more."""
+
+    def __init__(self, stream=None, exit_now: Callable[[int], None] = os._exit):
+        self.signum: int | None = None
+        self._stream, self._exit_now = stream, exit_now
+
+    def __call__(self, signum: int, frame=None) -> None:
+        del frame
+        stream = self._stream or sys.stderr
+        name = signal.Signals(signum).name
+        if self.signum is not None:
+            print(f"{name} again: exiting now, without a checkpoint", file=stream, flush=True)
+            self._exit_now(128 + signum)
+            return
+        self.signum = signum
+        print(f"{name} received: stopping after the chunk in flight, with a checkpoint "
+              f"(send it again to exit at once)", file=stream, flush=True)
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+
+@contextlib.contextmanager
+def handle_stop_signals(request: StopRequest):
+    """Route SIGINT and SIGTERM to ``request`` while training. Python delivers signals to the
+    main thread only; called from another thread this leaves the handlers as they are."""
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    previous = {signum: signal.signal(signum, request) for signum in STOP_SIGNALS}
+    try:
+        yield request
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def checkpoint_due(run: RunConfig, step: int, saved_step: int | None, saved_at: float,
+                   now: float) -> bool:
+    """Whether to checkpoint at ``step``: first right after the run's first chunk, then by
+    time (``save_every`` seconds) or by env steps (``save_every_steps``), whichever comes."""
+    if saved_step is None:
+        return True
+    if step <= saved_step:
+        return False
+    by_time = run.save_every > 0 and now - saved_at >= run.save_every
+    by_steps = (run.save_every_steps > 0
+                and step // run.save_every_steps > saved_step // run.save_every_steps)
+    return by_time or by_steps
+
+
 def train(setup: Setup, logdir, logger=None,
-          after_evaluation: Callable[[RunState, int], None] | None = None) -> RunState | None:
+          after_evaluation: Callable[[RunState, int], None] | None = None,
+          stop: StopRequest | None = None) -> RunState | None:
     """Run (or resume) training until ``run.steps`` env steps; returns the final run state
     (None when the logdir already holds a complete run: nothing is compiled then).
 
@@ -891,6 +1007,10 @@ def train(setup: Setup, logdir, logger=None,
     Chunks end early where they would pass an evaluation point or the budget, so evaluations
     fall on multiples of ``eval_every`` (to within K batched env steps) and the budget is
     overshot by less than K * num_envs env steps.
+
+    SIGINT and SIGTERM end the run at the next chunk boundary (``stop``: the ``StopRequest``
+    that hears of them; by default one installed for this call): it checkpoints there, closes
+    its logs and raises :class:`RunStopped`.
     """
     run = setup.run
     logdir = pathlib.Path(logdir)
@@ -902,7 +1022,23 @@ def train(setup: Setup, logdir, logger=None,
         checkpointer.close()
         return None
     own_logger, logger = logger is None, logger or Logger(process_logdir(logdir), run.seeds)
+    request = stop or StopRequest(logger.stream)
+    try:
+        with handle_stop_signals(request):
+            return _train_until(setup, logdir, checkpointer, logger, after_evaluation, request)
+    finally:
+        logger.flush()
+        if own_logger:
+            logger.close()
+        checkpointer.close()
+
+
+def _train_until(setup: Setup, logdir: pathlib.Path, checkpointer, logger, after_evaluation,
+                 request: StopRequest) -> RunState:
+    """``train``'s body: compile, restore or initialise, then chunks until the budget."""
+    run = setup.run
     compiled, state = _prepare(setup, checkpointer, logger)
+    saved_step, saved_at = checkpointer.latest_step(), time.monotonic()
 
     def evaluate(state: RunState, step: int) -> None:
         run_evaluation(setup, compiled, state, logger)
@@ -918,8 +1054,13 @@ def train(setup: Setup, logdir, logger=None,
         step = int(host_counters(state)["env_steps"][0])
     _await_compiled(setup, compiled, state, logger)
     next_eval = (step // run.eval_every + 1) * run.eval_every
-    last_save = time.monotonic()
     while step < run.steps:
+        if request.requested:
+            if saved_step != step:
+                checkpointer.save(step, state)
+            stopped = RunStopped(request.signum, step, logdir)
+            logger.print(str(stopped))
+            raise stopped
         num_iters = min(setup.schedule.iters_per_chunk, iterations_until(setup, step, next_eval),
                         iterations_until(setup, step, run.steps))
         state, counters = _train_chunk(setup, compiled, state, num_iters, logger)
@@ -927,15 +1068,12 @@ def train(setup: Setup, logdir, logger=None,
         if step >= next_eval:
             evaluate(state, step)
             evaluated_at, next_eval = step, (step // run.eval_every + 1) * run.eval_every
-        if time.monotonic() - last_save >= run.save_every:
+        if step < run.steps and checkpoint_due(run, step, saved_step, saved_at,
+                                               time.monotonic()):
             checkpointer.save(step, state)
-            last_save = time.monotonic()
+            saved_step, saved_at = step, time.monotonic()
     if evaluated_at != step:
         evaluate(state, step)
     if checkpointer.latest_step() != step:
         checkpointer.save(step, state)
-    logger.flush()
-    if own_logger:
-        logger.close()
-    checkpointer.close()
     return state

@@ -9,6 +9,7 @@ import pytest
 import yaml
 
 from experiments import compare
+from scaffolder_jax.logger import standard_error
 
 SEEDS = (0, 1, 2)
 # method -> step -> per-seed scores (None: that seed has not reached the step)
@@ -102,7 +103,7 @@ def test_curves_use_only_steps_every_seed_reached(tmp_path):
     assert steps == [0, 1000]
     assert medians == pytest.approx([0.0, 0.2]) and errors == pytest.approx([0.0, _se([0.1, 0.2,
                                                                                          0.6])])
-    assert compare.standard_error([0.7]) == 0.0
+    assert standard_error([0.7]) == 0.0
 
 
 def test_normalisation_needs_both_references_and_a_nonzero_gap(tmp_path):
@@ -219,9 +220,8 @@ def test_a_usage_error_of_a_run_stops_at_once_with_2(tmp_path, capsys):
     assert not (tmp_path / "summary.json").exists()
 
 
-def test_run_method_streams_prefixed_lines_without_warp_noise(capsys):
-    script = ("import sys; print('step 1'); print('Failed to import warp: no module'); "
-              "print('to stderr', file=sys.stderr); sys.exit(3)")
+def test_run_method_streams_prefixed_lines_and_returns_the_exit_code(capsys):
+    script = "import sys; print('step 1'); print('to stderr', file=sys.stderr); sys.exit(3)"
     assert compare.run_method("scaffolder", [sys.executable, "-c", script]) == 3
     out = capsys.readouterr().out.splitlines()
     assert out == ["[scaffolder] step 1", "[scaffolder] to stderr"]

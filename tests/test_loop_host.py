@@ -284,4 +284,5 @@ def test_checkpointer_prunes_old_steps_and_falls_back_when_the_newest_is_broken(
     messages = []
     step, restored = checkpointer.restore_latest(abstract, messages.append)
     assert step == 2 and np.array_equal(restored["x"], tree["x"] + 2)
-    assert "step 3 failed to load" in messages[0]
+    assert len(messages) == 1 and "3 could not be read" in messages[0]
+    assert "resuming from the one at step 2" in messages[0] and "\n" not in messages[0]

@@ -35,6 +35,7 @@ def test_scores_are_averaged_over_seeds_and_incomplete_steps_left_out(tmp_path):
         (5000, 1, "target", 0.5), (10000, 0, "target", 0.7), (10000, 1, "target", 0.5)])
     text = summarize.summarize([scaffolder, dreamer])
     assert "| env step | scaffolder | dreamerv3 |" in text
+    assert "| scaffolder | blind_nav | - | 2 | - |" in text
     assert "| 0 | 0.300 ± 0.100 (n=2) | 0.300 ± 0.000 (n=2) |" in text
     assert "| 5,000 | 0.800 ± 0.200 (n=2) | 0.500 ± 0.000 (n=2) |" in text
     assert "| 10,000 | - | 0.600 ± 0.100 (n=2) |" in text
@@ -67,3 +68,28 @@ def test_two_runs_of_one_method_keep_apart_and_a_missing_folder_exits_2(tmp_path
     with pytest.raises(SystemExit) as exit_info:
         summarize.main([str(tmp_path / "missing")])
     assert exit_info.value.code == 2 and "missing" in capsys.readouterr().err
+
+
+def test_three_seeds_give_the_standard_error_and_the_episode_count(tmp_path):
+    run = _write_run(tmp_path / "a", "dreamerv3", [
+        (0, 0, "target", 0.0), (0, 1, "target", 0.3), (0, 2, "target", 0.9)])
+    records = summarize.read_jsonl(run / "scores.jsonl")
+    for record in records:
+        record["episode_scores"] = [record["score"]] * 8
+    (run / "scores.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    (run / "config.yaml").write_text("env: car_flag\nmethod: dreamerv3\nsize: debug\n")
+    text = summarize.summarize([run])
+    # sample standard deviation of (0, 0.3, 0.9) is 0.458; over sqrt(3): 0.265 (the population
+    # deviation would give 0.216)
+    assert "| 0 | 0.400 ± 0.265 (n=3) |" in text
+    assert "| dreamerv3 | car_flag | debug | 3 | 8 |" in text
+
+
+def test_a_folder_of_runs_is_read_and_a_folder_without_runs_exits_2(tmp_path, capsys):
+    _write_run(tmp_path / "runs" / "a" if (tmp_path / "runs").mkdir() else tmp_path / "runs" / "a",
+               "dreamerv3", [(0, 0, "target", 0.5)])
+    assert "| 0 | 0.500 ± 0.000 (n=1) |" in summarize.summarize([tmp_path / "runs"])
+    (tmp_path / "empty" / "sub").mkdir(parents=True)
+    with pytest.raises(SystemExit) as exit_info:
+        summarize.main([str(tmp_path / "empty")])
+    assert exit_info.value.code == 2 and "holds no run" in capsys.readouterr().err
