@@ -18,8 +18,8 @@ to ``step`` ignores its action and returns the first observation of a fresh epis
 replay, and the terminal frame is never lost. The finished episode's statistics stay in
 ``info["last_episode"]`` until the next episode ends.
 
-Every task also puts its simulator state (tasks.md's ``sim_state``, a float32 vector used only by
-the RMA+ baseline) in ``info["sim_state"]``, outside ``obs``: Dreamer methods never see it and
+Every task also puts its simulator state (``sim_state``, docs/tasks.md §1: a float32 vector kept for
+an RMA+ baseline) in ``info["sim_state"]``, outside ``obs``: Dreamer methods never see it and
 replay does not store it.
 """
 

@@ -15,7 +15,7 @@ Two ways to find the hits give the same answer (tests/test_render.py checks both
 MuJoCo's ``mj_ray``):
 
 * ``method="mjx"``: ``mujoco.mjx.ray`` vmapped over the pixels, with the render geoms selected by
-  a geom-group mask, as tasks.md §3 describes.
+  a geom-group mask, as docs/tasks.md §3 describes.
 * ``method="primitive"`` (the default): the same ray-primitive tests, written here for a whole
   image at once. ``mjx.ray`` transforms every ray into every geom frame with a batched matrix
   product and tests boxes face by face; under ``vmap`` over pixels and worlds that materialises
@@ -136,7 +136,7 @@ def ensure_material(spec_or_model):
 
 def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> tuple[float, ...]:
     """MJCF ``xyaxes`` of a fixed camera at `pos` looking at `target` with `up` pointing up in
-    the image (tasks.md §3: fixed cameras get an explicit orientation, not ``targetbody``)."""
+    the image (docs/tasks.md §3: fixed cameras get an explicit orientation, not ``targetbody``)."""
     pos, target, up = (np.asarray(v, np.float64) for v in (pos, target, up))
     back = pos - target  # the camera looks along its -z axis
     if np.linalg.norm(back) == 0:
@@ -182,7 +182,7 @@ def select_render_geoms(mj_model: mujoco.MjModel, config: CameraConfig) -> np.nd
     A geom is rendered if its type is a render type, its group is selected and its body is not
     excluded. Geoms of other types (meshes, cylinders, ellipsoids, ...) in an explicitly selected
     group are an error: they would silently vanish from the image; give them a primitive proxy in
-    the render group (tasks.md §3). Fully transparent geoms are skipped later, at render time.
+    the render group (docs/tasks.md §3). Fully transparent geoms are skipped later, at render time.
     """
     types = mj_model.geom_type
     selected = np.ones(mj_model.ngeom, bool)

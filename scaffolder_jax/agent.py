@@ -1,4 +1,34 @@
-"""The Agent: init, act and update for every method preset (contract: .briefs/agent_api.md).
+"""The Agent: init, act and update for every method preset.
+
+The interface the training loop (``scaffolder_jax.loop``) relies on, which any agent must offer
+(``tests/fake_agent.py`` is a minimal one):
+
+- ``Agent(config, obs_spec, action_spec)``; everything below must be jittable and vmappable
+  over a leading seed axis (pure functions of their arguments, no host side effects).
+- ``has_explore_policy``: a static bool, whether a privileged exploration policy π⁺ exists.
+  When it does, the loop alternates π⁺ and π⁻ per env and episode and evaluates both.
+- ``guided`` (optional, False when absent): a static bool for guided observability; the loop
+  then evaluates π⁻ and π⁺ in separate rollouts, since π⁻'s must drop the privileged keys.
+- ``init(key) -> train_state``: every learned quantity as one pytree. The loop keeps it in the
+  run state, shards and checkpoints it whole, and hands it to ``act`` and ``update``.
+- ``initial_carry(batch_size) -> carry``: the acting state between env steps, a pytree whose
+  leaves have a leading ``batch_size`` axis.
+- ``act(train_state, carry, obs, is_first, key, policy, env_step=0) -> (carry, action)``:
+  ``obs`` is the batched observation ``{"target": {...}, "privileged": {...}}`` (leading axis
+  B), ``is_first`` a (B,) bool array (the agent resets its own state there), ``env_step`` the
+  env steps so far. ``policy`` is ``"target"`` (π⁻), ``"explore"`` (π⁺), ``"eval"`` (what the
+  preset deploys) as a static string, or a (B,) bool array, possibly traced, that is True where
+  π⁺ acts; without π⁺ every choice is π⁻. ``action``: float32 (B, action_size), sampled,
+  one-hot for discrete actions.
+- ``update(train_state, batch, key, env_step=0) -> (train_state, metrics)``: ``batch`` is
+  ``replay.sample``'s layout, leaves (B, T, ...): ``obs`` (both streams, no ``log_*`` keys),
+  ``action`` (the action taken at o_t, zero at ``is_last``), ``reward`` (received on arriving
+  at o_t), ``is_first`` (True at index 0), ``is_last``, ``is_terminal``. ``metrics`` is a flat
+  dict of float scalars that must contain ``"nonfinite"`` (> 0: the update was discarded,
+  its parameters unchanged); the loop averages every metric over a chunk.
+
+``values(train_state, carry)`` (the critics' values of the states an acting step left in
+``carry``) serves the learning tests, not the loop.
 
 The preset's switches (config.MethodConfig) decide which networks exist:
 
@@ -13,9 +43,9 @@ The preset's switches (config.MethodConfig) decide which networks exist:
   π⁻'s rollouts in the target WM with R⁻ and C⁻, DreamerV3's way; nothing else reads it
   (scaffolder_jax/td_lambda.py compares its λ-return with NLI's).
 
-One update (spec §4.1) is one pure function: world-model step, start states, π⁺ step, π⁻ step,
-v⁺ step, v step. If any loss or gradient is non-finite the whole update is discarded (the old
-state is kept, ``skipped`` counts it) and ``metrics["nonfinite"]`` is 1.
+One update (docs/algorithm.md §4.1) is one pure function: world-model step, start states, π⁺ step,
+π⁻ step, v⁺ step, v step. If any loss or gradient is non-finite the whole update is discarded (the
+old state is kept, ``skipped`` counts it) and ``metrics["nonfinite"]`` is 1.
 
 Four implementation choices keep the compiled program small (XLA compile time grows with the
 number of kernels, and so does GPU launch overhead):
@@ -89,7 +119,7 @@ class TrainState:
 
 
 def make_optimizer(config: OptConfig) -> optax.GradientTransformation:
-    """Global-norm clip → Adam(β 0.9, 0.999) → constant learning rate (spec §3.6)."""
+    """Global-norm clip → Adam(β 0.9, 0.999) → constant learning rate (docs/algorithm.md §3.6)."""
     return optax.chain(optax.clip_by_global_norm(config.clip),
                        optax.adam(config.lr, b1=0.9, b2=0.999, eps=config.eps))
 
@@ -109,7 +139,8 @@ def _all_finite(tree) -> jax.Array:
 
 
 def _flatten_starts(tree):
-    """(B, T, ...) → (B·T, ...): every replay step is an imagination start (spec §4.1.3)."""
+    """(B, T, ...) → (B·T, ...): every replay step is an imagination start
+    (docs/algorithm.md §4.1, step 3)."""
     return jax.tree.map(lambda x: sg(x.reshape((-1,) + x.shape[2:])), tree)
 
 
@@ -303,7 +334,7 @@ class Agent:
 
     def preprocess(self, batch: dict) -> dict:
         """Shift actions (the RSSM at t consumes a_{t−1}), cont = 1 − is_terminal, force
-        is_first at index 0 (spec §5.4)."""
+        is_first at index 0 (docs/algorithm.md §5.4)."""
         action = batch["action"].astype(f32)
         prev_action = jnp.concatenate([jnp.zeros_like(action[:, :1]), action[:, :-1]], 1)
         is_first = batch["is_first"].astype(bool).at[:, 0].set(True)
@@ -313,7 +344,8 @@ class Agent:
                 "cont": 1.0 - is_terminal.astype(f32)}
 
     def model_loss(self, model_params: dict, data: dict, priv_keep, noises):
-        """Every world-model loss of spec §3.1 (both WMs, jointly scanned) → (total, aux)."""
+        """Every world-model loss of docs/algorithm.md §3.1 (both WMs, jointly scanned)
+        → (total, aux)."""
         wm_params = model_params["wm"]
         with phase("encode"):
             embeds = [self.wm.encode(wm_params, data["obs"], priv_keep)]
@@ -351,14 +383,14 @@ class Agent:
         return total, (aux, metrics)
 
     def update(self, train_state: TrainState, batch: dict, key, env_step=0):
-        """One training update (spec §4.1) → (train_state, metrics)."""
+        """One training update (docs/algorithm.md §4.1) → (train_state, metrics)."""
         ts = train_state
         data = self.preprocess(batch)
         noise = _nest(dists.uniform_noise(key,
                                           self.update_noise_shapes(*data["is_first"].shape)))
         metrics, grads_norms = {}, {}
         priv_keep = None
-        if self.guided:  # one Bernoulli(p_keep) draw per sequence (spec §6.2)
+        if self.guided:  # one Bernoulli(p_keep) draw per sequence (docs/algorithm.md §6.2)
             priv_keep = (noise["keep"] < self.keep_probability(env_step)).astype(f32)
         if priv_keep is not None:
             metrics["guided/p_keep"] = self.keep_probability(env_step)
@@ -516,7 +548,8 @@ class Agent:
         return traj, returns
 
     def _full_actor_loss(self, actor_params, params, starts, terminal, retnorm, noise):
-        """π⁺: standard imagination in the scaffolded WM with R⁺, C⁺, v⁺ (spec §4.3)."""
+        """π⁺: standard imagination in the scaffolded WM with R⁺, C⁺, v⁺
+        (docs/algorithm.md §4.3)."""
         cfg = self.config
         with phase("imagine"):
             traj, dist, rewards = imagine(self.full_wm, params["full_wm"], self.full_actor,

@@ -1,4 +1,4 @@
-"""Actors, critics, λ-returns and the actor and critic losses (spec §2.6, §3.2-§3.5).
+"""Actors, critics, λ-returns and the actor and critic losses (docs/algorithm.md §2.6, §3.2-§3.5).
 
 A trajectory is a dict of named state parts with a leading H + 1 axis: ``deter``/``stoch`` for
 s⁻, ``full_deter``/``full_stoch`` for s⁺, and ``action``. Networks read the parts they are
@@ -90,7 +90,7 @@ class Actor:
         return dists.normal_entropy(dist["std"])
 
     def policy(self, params):
-        """``(traj_parts, noise) -> (action, dist)`` acting on sg(state) (spec §3.4).
+        """``(traj_parts, noise) -> (action, dist)`` acting on sg(state) (docs/algorithm.md §3.4).
 
         A REINFORCE actor's action is stop-gradiented: its loss reaches the actor only through
         log π(sg(a) | sg(s)), so the straight-through sample's gradient could only feed the
@@ -160,7 +160,7 @@ def trajectory_weights(conts, discount: float):
 
 def actor_loss(actor: Actor, config: AgentConfig, traj: dict, actor_dist: dict, rewards,
                values, retnorm: dict):
-    """The actor loss of spec §3.4 on one imagined trajectory.
+    """The actor loss of docs/algorithm.md §3.4 on one imagined trajectory.
 
     traj: needs "action" and "weight" (H + 1, N); actor_dist: π's outputs at each state (on
     sg(s)); rewards (H, N); values (H + 1, N) from the online critic (not stop-gradiented).
@@ -213,6 +213,7 @@ def slow_update(slow, online, updates, fraction: float, every: int):
 
 
 def bc_loss(actor: Actor, params, student_input, teacher_action):
-    """−log π⁻(sg(â) | sg(s⁻)) averaged over replay states (dreamerv3_bc, spec §6.2)."""
+    """−log π⁻(sg(â) | sg(s⁻)) averaged over replay states (dreamerv3_bc;
+    docs/algorithm.md §6.2)."""
     dist = actor.dist(params, sg(student_input))
     return -jnp.mean(actor.log_prob(dist, sg(teacher_action)))

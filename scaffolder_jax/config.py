@@ -1,11 +1,11 @@
 """Typed, frozen configuration: model sizes, method presets and per-task settings.
 
-Every number here comes from spec/algorithm.md (section numbers in comments). The config is a tree
-of frozen dataclasses so that dotted overrides (``rssm.deter=64``, ``actor_opt.lr=1e-4``) can be
-applied generically with :func:`apply_overrides`.
+Every number here is explained in docs/algorithm.md (its section numbers are in the comments).
+The config is a tree of frozen dataclasses so that dotted overrides (``rssm.deter=64``,
+``actor_opt.lr=1e-4``) can be applied generically with :func:`apply_overrides`.
 
-A method preset is data (:class:`MethodConfig`): a handful of switches (spec §6.1) that the agent
-reads. Nothing subclasses anything per method.
+A method preset is data (:class:`MethodConfig`): a handful of switches (docs/algorithm.md §6.1) that
+the agent reads. Nothing subclasses anything per method.
 """
 
 from __future__ import annotations
@@ -92,8 +92,8 @@ class ActorConfig:
     minstd: float = 0.1
     maxstd: float = 1.0
     unimix: float = 0.01
-    entropy: float = 3e-4  # actent (spec §3.1)
-    # "auto": backprop for continuous actions, reinforce for discrete ones (spec §3.4).
+    entropy: float = 3e-4  # actent (docs/algorithm.md §3.1)
+    # "auto": backprop for continuous actions, reinforce for discrete ones (docs/algorithm.md §3.4).
     grad: str = "auto"
 
 
@@ -137,7 +137,7 @@ class RetNormConfig:
 
 
 # --------------------------------------------------------------------------------------------
-# Method switches (spec §6.1)
+# Method switches (docs/algorithm.md §6.1)
 # --------------------------------------------------------------------------------------------
 
 STATE_INPUTS = ("deter", "stoch", "full_deter", "full_stoch")
@@ -145,8 +145,8 @@ STATE_INPUTS = ("deter", "stoch", "full_deter", "full_stoch")
 
 @dataclasses.dataclass(frozen=True)
 class MethodConfig:
-    """The switches of spec §6.1. Key selections are ``"target"`` (o⁻), ``"full"`` (o⁺), or an
-    explicit tuple of observation key names."""
+    """The switches of docs/algorithm.md §6.1. Key selections are ``"target"`` (o⁻), ``"full"``
+    (o⁺), or an explicit tuple of observation key names."""
 
     name: str = "scaffolder"
     arch: str = "dual"                      # dual: two WMs, four behaviour nets; single: one each
@@ -236,7 +236,7 @@ def validate_method(method: MethodConfig) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Model sizes (spec §10)
+# Model sizes (docs/algorithm.md §10)
 # --------------------------------------------------------------------------------------------
 
 
@@ -265,7 +265,7 @@ SIZES: dict[str, SizeConfig] = {
 
 
 # --------------------------------------------------------------------------------------------
-# Per-task settings (spec §11)
+# Per-task settings (docs/algorithm.md §11)
 # --------------------------------------------------------------------------------------------
 
 
@@ -287,7 +287,7 @@ class TaskSettings:
 
     @property
     def effective_replay_size(self) -> int:
-        """The replay never holds more than the budget (spec §11)."""
+        """The replay never holds more than the budget (docs/algorithm.md §11)."""
         return min(self.replay_size, self.budget)
 
 
@@ -353,7 +353,7 @@ class AgentConfig:
     batch_length: int = 64
     budget: int = 1_000_000        # env steps; only the guided_obs schedule reads it
     precision: str = "bfloat16"    # "bfloat16" compute with float32 params, or "float32"
-    # Observation keys no encoder or decoder ever reads (RMA+'s simulator state, spec tasks §1);
+    # Observation keys no encoder or decoder ever reads (RMA+'s simulator state, docs/tasks.md §1);
     # keys starting with "log_" are always ignored as well.
     ignore_keys: tuple = ("sim_state",)
     # Analysis only (the TD(λ) study, scaffolder_jax/td_lambda.py): also train a critic on s⁻
@@ -383,7 +383,8 @@ def validate_td_probe(config: AgentConfig) -> None:
 
 
 def apply_size(config: AgentConfig, size: str) -> AgentConfig:
-    """Override deter, every cnn_depth, and the units/layers of every head (spec §10)."""
+    """Override deter, every cnn_depth, and the units/layers of every head
+    (docs/algorithm.md §10)."""
     if size not in SIZES:
         raise ValueError(f"unknown model size {size!r}; valid sizes: {', '.join(SIZES)}")
     s = SIZES[size]
@@ -408,7 +409,7 @@ def make_agent_config(method: str, size: str | None = None, task: str | None = N
     """The AgentConfig of ``method`` at model ``size`` (None: the task's size) for ``task``.
 
     ``task_settings`` override fields of the task's :class:`TaskSettings` (e.g. ``horizon=6``).
-    Task settings apply first, the size second (spec §10: the size wins).
+    Task settings apply first, the size second (docs/algorithm.md §10: the size wins).
     """
     if method not in METHOD_PRESETS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")

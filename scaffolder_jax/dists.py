@@ -1,8 +1,9 @@
-"""Distributions as plain functions of float32 arrays (DreamerV3 v1.5 semantics, spec §2.1).
+"""Distributions as plain functions of float32 arrays (DreamerV3 v1.5 semantics;
+docs/algorithm.md §2.1).
 
 Network heads return raw float32 outputs (logits, means, ...); everything here turns those into
 samples, modes, log-probabilities, entropies and losses. Also the percentile return normaliser
-(spec §3.2).
+(docs/algorithm.md §3.2).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Imagination: plain Dreamer rollouts in one world model, and Nested Latent Imagination (NLI,
-spec §4.2), both as ``lax.scan`` over the horizon; ``imagine_nested_and_full`` runs Scaffolder's
-two (π⁻'s NLI, π⁺'s plain rollout in the scaffolded WM) as one scan.
+docs/algorithm.md §4.2), both as ``lax.scan`` over the horizon; ``imagine_nested_and_full`` runs
+Scaffolder's two (π⁻'s NLI, π⁺'s plain rollout in the scaffolded WM) as one scan.
 
 Each returns ``(traj, actor_dist, rewards)``: ``traj`` holds the named state parts, ``action``,
 ``cont`` (c₀ = 1 − is_terminal of the start, then the continue head's mode) and ``weight``, all
@@ -101,7 +101,7 @@ def _target_follows(target_cell, full_wm: WorldModel, full_params, act, state: d
 def imagine_nested(target_wm: WorldModel, target_params, full_wm: WorldModel, full_params,
                    actor: Actor, actor_params, start: dict, full_start: dict, start_terminal,
                    horizon: int, noise: dict, discount: float, embed_override=None):
-    """NLI (spec §4.2). Per step t = 0 … H−1:
+    """NLI (docs/algorithm.md §4.2). Per step t = 0 … H−1:
 
     1. s⁺_{t+1} from the scaffolded prior on (s⁺_t, a_t);
     2. ê⁻_{t+1} = mean of the embed head on s⁺_{t+1};

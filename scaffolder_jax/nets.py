@@ -1,4 +1,4 @@
-"""Network building blocks (flax.linen, DreamerV3 v1.5 semantics, spec §2.1-§2.4).
+"""Network building blocks (flax.linen, DreamerV3 v1.5 semantics, docs/algorithm.md §2.1-§2.4).
 
 Parameters are always float32; matmuls and convolutions run in the module's ``dtype`` (bfloat16
 by default); LayerNorm statistics and every head output are float32. Heads return raw outputs;

@@ -1,8 +1,9 @@
 """On-device replay: one ring buffer of steps per env, sampled as fixed-length windows.
 
-Spec §5.4: the reference stores every overlapping window of ``T`` steps (stride 1) and samples
-windows uniformly. Storing steps instead of windows and drawing a uniform (env, start) pair among
-the starts whose whole window is written gives the same distribution without T-fold duplication.
+docs/algorithm.md §5.4: the reference stores every overlapping window of ``T`` steps (stride 1) and
+samples windows uniformly. Storing steps instead of windows and drawing a uniform (env, start) pair
+among the starts whose whole window is written gives the same distribution without T-fold
+duplication.
 
 Layout: every leaf of ``Replay.steps`` is ``(capacity, num_envs, ...)`` (time-major, so one env
 step of all envs is one contiguous row write). All envs insert together, so one ``cursor`` and one
@@ -37,7 +38,7 @@ class Replay:
 
 def stored_keys(obs_spec: ObsSpec) -> dict[str, tuple[str, ...]]:
     """Per stream, the observation keys the replay stores: every spec key except ``log_*``
-    (logging-only keys never reach the agent or the replay, tasks.md §1)."""
+    (logging-only keys never reach the agent or the replay, docs/tasks.md §1)."""
     return {stream: tuple(key for key in obs_spec.stream(stream) if not key.startswith("log_"))
             for stream in STREAMS}
 
@@ -67,8 +68,8 @@ def bytes_per_step(obs_spec: ObsSpec, action_spec: ActionSpec) -> int:
 
 
 def capacity_per_env(replay_size: int, budget: int, num_envs: int) -> int:
-    """Spec §5.4 / §11: the replay never holds more than the budget; the total is split over
-    the envs (rounded up, so the total is at least ``min(replay_size, budget)``)."""
+    """docs/algorithm.md §5.4 / §11: the replay never holds more than the budget; the total is split
+    over the envs (rounded up, so the total is at least ``min(replay_size, budget)``)."""
     if replay_size < 1 or budget < 1 or num_envs < 1:
         raise ValueError(f"replay_size, budget and num_envs must be >= 1, got {replay_size}, "
                          f"{budget}, {num_envs}")
@@ -132,7 +133,7 @@ def window_indices(replay: Replay, key: jax.Array, batch_size: int, length: int)
 
 def sample(replay: Replay, key: jax.Array, batch_size: int, length: int) -> dict:
     """A batch of windows, leaves ``(batch_size, length, ...)``, in the layout
-    ``Agent.update`` takes. ``is_first[:, 0]`` is forced True (spec §5.4)."""
+    ``Agent.update`` takes. ``is_first[:, 0]`` is forced True (docs/algorithm.md §5.4)."""
     time, env = window_indices(replay, key, batch_size, length)
     batch = jax.tree.map(lambda buffer: buffer[time, env], replay.steps)
     batch["is_first"] = batch["is_first"].at[:, 0].set(True)

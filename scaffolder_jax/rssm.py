@@ -1,5 +1,6 @@
-"""The RSSM (spec §2.3): a flax module for the per-step networks, plus pure functions that step,
-observe (``lax.scan`` over T) and imagine (``lax.scan`` over H) with explicit params and noise.
+"""The RSSM (docs/algorithm.md §2.3): a flax module for the per-step networks, plus pure functions
+that step, observe (``lax.scan`` over T) and imagine (``lax.scan`` over H) with explicit params and
+noise.
 
 A state is ``{"deter": (..., D), "stoch": (..., S, C) one-hot, "logit": (..., S, C)}``, all
 float32 (the recurrences run in float32; only the matmuls use the compute dtype).
@@ -52,7 +53,8 @@ class RSSM(nn.Module):
         return dists.unimix_logits(logits, self.unimix)
 
     def sequence(self, prev_state, prev_action):
-        """h_t = GRU(h_{t−1}, [z_{t−1}; a_{t−1}]) with the v1.5 gating (spec §2.3 step 2)."""
+        """h_t = GRU(h_{t−1}, [z_{t−1}; a_{t−1}]) with the v1.5 gating (docs/algorithm.md §2.3,
+        step 2)."""
         if self.action_clip > 0:
             prev_action = prev_action * sg(
                 self.action_clip / jnp.maximum(self.action_clip, jnp.abs(prev_action)))

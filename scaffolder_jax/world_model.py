@@ -1,4 +1,4 @@
-"""One world model for one observation stream (spec §2.2-§2.5, §3.1).
+"""One world model for one observation stream (docs/algorithm.md §2.2-§2.5, §3.1).
 
 :class:`WorldModel` is built from an ObsSpec and two key sets: what it encodes and what it decodes.
 Scaffolder builds it twice: the target WM (encodes o⁻) and the scaffolded WM (encodes o⁺, and
@@ -189,7 +189,7 @@ class WorldModel:
         return self.cont_head.apply({"params": params["cont"]}, feat)["logit"]
 
     def predict_embed(self, params, feat):
-        """Mean of the embed head: ê⁻ (spec §2.5)."""
+        """Mean of the embed head: ê⁻ (docs/algorithm.md §2.5)."""
         return self.embed_head.apply({"params": params["embed"]}, feat)["pred"]
 
     # ---- losses ------------------------------------------------------------------------------

@@ -1,8 +1,9 @@
 """Small stand-ins for the loop tests: a tiny pure-JAX env and an agent with the Agent API.
 
-``FakeAgent`` satisfies the contract in .briefs/agent_api.md (init / initial_carry / act / update /
-has_explore_policy) with linear policies and one Adam step on a regression loss, so the loop's
-bookkeeping (counters, replay, alternation, resume) can be tested cheaply and exactly.
+``FakeAgent`` offers the interface the loop relies on (``scaffolder_jax/agent.py``'s module
+docstring: init / initial_carry / act / update / has_explore_policy) with linear policies and one
+Adam step on a regression loss, so the loop's bookkeeping (counters, replay, alternation,
+resume) can be tested cheaply and exactly.
 ``TinyEnv`` has both streams (a vector target key, a vector and a uint8 image privileged key),
 terminations and truncations, and can render.
 """

@@ -443,7 +443,7 @@ def test_backprop_actor_loss_flows_through_nli_but_updates_only_the_actor():
     grads, updated = _actor_grads_and_step(agent)
     reached = nonzero_paths(grads)
     # the return is differentiated through both GRUs, the scaffolded prior, the embed head,
-    # the target posterior, R⁺ and v (spec §4.2) ...
+    # the target posterior, R⁺ and v (docs/algorithm.md §4.2) ...
     for path in ("['full_wm']['rssm']", "['full_wm']['embed']", "['full_wm']['reward']",
                  "['wm']['rssm']", "['critic']['mlp']", "['actor']['mlp']"):
         assert path in reached, (path, reached)

@@ -40,7 +40,8 @@ def test_make_agent_config_applies_task_then_size():
     cube = make_agent_config("scaffolder", task="blind_cube")
     assert cube.discount == pytest.approx(0.996997, abs=1e-6)
     monkey = make_agent_config("scaffolder", task="noisy_monkey")
-    # the size overrides deter, but the task's encoder MLP width 256 survives (spec §10)
+    # the size overrides deter, but the task's encoder MLP width 256 survives
+    # (docs/algorithm.md §10)
     assert monkey.rssm.deter == 2048 and monkey.encoder.mlp_units == 256
     assert monkey.decoder.mlp_units == 1024 and monkey.encoder.mlp_layers == 5
     small = make_agent_config("dreamerv3", "small")

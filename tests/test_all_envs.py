@@ -103,7 +103,7 @@ def test_states_match_the_specs(run):
             assert flag.shape == batch and flag.dtype == jnp.bool_
         for name, value in state.metrics.items():
             assert value.shape == batch and value.dtype == jnp.float32, name
-        sim_state = state.info["sim_state"]   # tasks.md §1: every env provides one
+        sim_state = state.info["sim_state"]   # docs/tasks.md §1: every env provides one
         assert sim_state.ndim == 2 and sim_state.shape[0] == batch[0]
         assert sim_state.dtype == jnp.float32
     assert env.obs_spec.target, "the target stream must have at least one key"

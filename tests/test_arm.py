@@ -291,7 +291,7 @@ def test_reset_state_matches_c_forward():
 # --------------------------------------------------------------------------------------------
 
 TASKS = ("blind_pick", "wrist_pick_place", "occluded_pick_place")
-SPEC_STREAMS = {   # spec/tasks.md §5.1, §5.9, §5.10: (target images, privileged images, size)
+SPEC_STREAMS = {   # docs/tasks.md §5.1, §5.9, §5.10: (target images, privileged images, size)
     "blind_pick": ((), ("camera_front", "camera_side", "gripper_camera_rgb"), 32),
     "wrist_pick_place": (("gripper_camera_rgb",), ("camera_behind", "camera_side"), 64),
     "occluded_pick_place": (("camera_front",), ("gripper_camera_rgb", "camera_side"), 64),
@@ -441,9 +441,9 @@ WRIST_BIN_FRACTION = 0.08
 
 @_shares_images_fn("wrist_pick_place")
 def test_wrist_camera_shows_the_bin_while_carrying_the_cube():
-    """wrist_pick_place's target stream sees the scene only from the wrist (spec §5.9), so with
-    the cube grasped its wrist view must show the bin it is carried to; at the spec's 0.10 m
-    mount (kept by blind_pick) it does not, which is why the pick-and-place tasks deviate."""
+    """wrist_pick_place's target stream sees the scene only from the wrist (docs/tasks.md §5.9), so
+    with the cube grasped its wrist view must show the bin it is carried to; at blind_pick's 0.10 m
+    mount it does not, which is why the pick-and-place tasks deviate."""
     assert default_config("blind_pick").wrist_camera_height == gripper.WRIST_CAMERA_HEIGHT
     for name in ("wrist_pick_place", "occluded_pick_place"):
         assert default_config(name).wrist_camera_height == PICK_PLACE_WRIST_CAMERA_HEIGHT

@@ -98,7 +98,8 @@ def test_overrides_are_parsed_by_field_type():
     assert experiment.agent.actor_opt.lr == 3e-3 and experiment.task.grid_size == 5
     assert experiment.agent.method.critic_inputs == ("deter", "stoch")
     assert experiment.agent.size == "debug" and experiment.run.num_envs == 2
-    # Task defaults without blocks: blind_nav is xsmall, ratio 512, 250k steps (spec §11).
+    # Task defaults without blocks: blind_nav is xsmall, ratio 512, 250k steps
+    # (docs/algorithm.md §11).
     default = cli.parse_args(["--env=blind_nav"])
     assert (default.size, default.run.train_ratio, default.run.steps) == ("xsmall", 512, 250_000)
     assert default.run.eval_every == 10_000 and default.run.num_envs == 4

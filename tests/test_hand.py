@@ -1,4 +1,4 @@
-"""The Shadow Hand tasks ``blind_cube`` and ``blind_pen`` (tasks.md §5.4-§5.6), on CPU.
+"""The Shadow Hand tasks ``blind_cube`` and ``blind_pen`` (docs/tasks.md §5.4-§5.6), on CPU.
 
 The hand is slow to compile, so one jitted step function (the training-wrapped cube, batch 2)
 serves every dynamic test; touch sensing is checked on C MuJoCo states moved into MJX with

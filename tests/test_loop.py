@@ -100,7 +100,7 @@ def test_replay_holds_every_transition_in_order(setup, straight_run):
     action, reward = steps["action"], steps["reward"]
     assert first[:, 0].all()                       # the reset observation
     np.testing.assert_array_equal(first[:, 1:], last[:, :-1])   # delayed auto-reset
-    assert np.all(action[last] == 0.0)              # zero action at is_last (spec §5.1)
+    assert np.all(action[last] == 0.0)      # zero action at is_last (docs/algorithm.md §5.1)
     np.testing.assert_allclose(action[~last].sum(-1), 1.0, atol=1e-6)   # one-hot elsewhere
     np.testing.assert_allclose(action[~last].max(-1), 1.0, atol=1e-6)
     assert np.all(reward[first] == 0.0)

@@ -127,7 +127,7 @@ def test_num_windows_counts_over_all_envs():
 
 
 def test_capacity_and_bytes():
-    # min(replay_size, budget) in total, split over envs (spec §5.4 / §11).
+    # min(replay_size, budget) in total, split over envs (docs/algorithm.md §5.4 / §11).
     assert replay_lib.capacity_per_env(1_000_000, 250_000, 4) == 62_500
     assert replay_lib.capacity_per_env(500_000, 1_000_000, 4) == 125_000
     assert replay_lib.capacity_per_env(10, 100, 4) == 3  # rounded up

@@ -1,4 +1,4 @@
-"""The pure-JAX small tasks (tasks.md §6): known-answer rewards, terminations and observations,
+"""The pure-JAX small tasks (docs/tasks.md §6): known-answer rewards, terminations and observations,
 reset distributions, and the information structure (what the target stream can and cannot see).
 
 Rollouts run on the unwrapped task from a chosen initial state (``reset_to``) with a fixed action
@@ -146,7 +146,7 @@ def test_blind_nav_resets_are_uniform_over_distinct_cells(nav):
 # --------------------------------------------------------------------------------------------
 
 BUMPS_STEPS = 40
-# tasks.md's action order: left (−x), right (+x), backward (−y), forward (+y), stay
+# docs/tasks.md's action order: left (−x), right (+x), backward (−y), forward (+y), stay
 L, R, B, F, S = range(5)
 
 

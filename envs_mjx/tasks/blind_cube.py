@@ -1,4 +1,4 @@
-"""``blind_cube``: Blind & Numb Cube (tasks.md §5.6; original
+"""``blind_cube``: Blind & Numb Cube (docs/tasks.md §5.6; original
 ``PrivilegedHandManipulateBlockRotateZ_BooleanTouchSensorsDense-v1``).
 
 Rotate a 5 cm cube about z in the Shadow Hand to a goal orientation. Each start rotates the

@@ -1,4 +1,4 @@
-"""``blind_nav``: the paper's blind gridworld, used for the TD(λ) study (tasks.md §6.3).
+"""``blind_nav``: the paper's blind gridworld, used for the TD(λ) study (docs/tasks.md §6.3).
 
 The agent knows only its own cell (target stream); the goal cell is privileged. Each episode
 places agent and goal on distinct uniformly random cells of a 15 x 15 grid. Four moves (−x, +x,

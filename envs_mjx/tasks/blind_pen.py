@@ -1,4 +1,4 @@
-"""``blind_pen``: Blind & Numb Pen (tasks.md §5.5; original
+"""``blind_pen``: Blind & Numb Pen (docs/tasks.md §5.5; original
 ``PrivilegedHandManipulatePenRotate_BooleanTouchSensorsDense-v1``).
 
 Rotate a pen (capsule, radius 0.008, half-length 0.1) in the Shadow Hand to a goal orientation.

@@ -1,4 +1,4 @@
-"""``blind_pick`` (spec/tasks.md §5.1): find a 5 cm cube on the table by touch, grasp it and lift
+"""``blind_pick`` (docs/tasks.md §5.1): find a 5 cm cube on the table by touch, grasp it and lift
 it to a fixed goal. The target stream sees only the gripper (robot_state) and two finger touch
 flags; three 32x32 cameras that show the cube are privileged. Scene, gripper and cameras:
 ``envs_mjx.tasks.gripper``.

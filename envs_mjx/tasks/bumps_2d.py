@@ -1,4 +1,4 @@
-"""``bumps_2d``: find the larger of two bumps on a 4 x 4 grid by touch (tasks.md §6.1).
+"""``bumps_2d``: find the larger of two bumps on a 4 x 4 grid by touch (docs/tasks.md §6.1).
 
 A finger on a slider moves one cell per step. What it feels (the target stream) is its own cell,
 the binned finger deflection θ and its previous action; the bump cells are privileged. Touch

@@ -1,4 +1,4 @@
-"""``car_flag``: COSIL's continuous Car-Flag (tasks.md §6.2).
+"""``car_flag``: COSIL's continuous Car-Flag (docs/tasks.md §6.2).
 
 A car on a line, x ∈ [−1.1, 1.1], driven by a force a ∈ [−1, 1]:
 

@@ -1,9 +1,9 @@
-"""Shared scene, gripper, camera and reward code of the arm tasks (spec/tasks.md §5.1, §5.8).
+"""Shared scene, gripper, camera and reward code of the arm tasks (docs/tasks.md §5.1, §5.8).
 
 ``blind_pick``, ``wrist_pick_place`` and ``occluded_pick_place`` share one robot: the Fetch
 two-finger gripper of gymnasium-robotics' pick-and-place model, **without the arm**. The arm's
 seven joints are meshes and passive joints that only carry the gripper to a mocap target; the
-spec's MJX section replaces them by a free-floating gripper body welded to that mocap target,
+MJX version replaces them by a free-floating gripper body welded to that mocap target,
 which keeps the original control scheme (Cartesian mocap deltas + two position-controlled slide
 fingers) and workspace at a fraction of the cost.
 
@@ -13,16 +13,16 @@ and gripper-link inertials, contact parameters of the gripper class, the grip si
 weld's solref/solimp, the finger actuators (kp 30000, ctrlrange 0..0.2), and the palm box, which
 is the bounding box of ``gripper_link.stl`` in the gripper-link frame.
 
-Decisions beyond the spec (each also stated where it is implemented):
+Decisions beyond the original scene (each also stated where it is implemented):
 - the gripper bodies have ``gravcomp=1``: the original arm holds the gripper up; a soft weld alone
   would let a 9.5 kg free body sag a fraction of a millimetre per step, and since every action
   re-centres the mocap on the current gripper position (the original ``mocap_set_action``), that
   sag would accumulate into a steady drift downwards;
-- the palm is visual only (the spec lists the colliding pairs; the 7 cm fingers keep a 5 cm cube
-  clear of the palm) and is left out of the wrist camera, which sits inside it;
-- every box-box pair uses condim 4 (the finger-cube grasp's value, spec §5.1; MuJoCo's own mixing
-  rule gives 4 to the finger-table pairs too): MJX compiles one collision function per (geom
-  types, condim) group, and a second box-box group made every compiled step ~20% larger. The
+- the palm is visual only (docs/tasks.md lists the colliding pairs; the 7 cm fingers keep a 5 cm
+  cube clear of the palm) and is left out of the wrist camera, which sits inside it;
+- every box-box pair uses condim 4 (the finger-cube grasp's value, docs/tasks.md §5.1; MuJoCo's
+  own mixing rule gives 4 to the finger-table pairs too): MJX compiles one collision function per
+  (geom types, condim) group, and a second box-box group made every compiled step ~20% larger. The
   cube-table torsional friction is MuJoCo's default 0.005, so resting and sliding barely change.
 """
 
@@ -45,7 +45,7 @@ from envs_mjx.core import ActionSpec, Env, EnvState, ObsSpec, image, initial_sta
 from envs_mjx.core import vector
 
 # --------------------------------------------------------------------------------------------
-# Constants of the scene (spec/tasks.md §5.1, §5.8)
+# Constants of the scene (docs/tasks.md §5.1, §5.8)
 # --------------------------------------------------------------------------------------------
 
 TIMESTEP = 0.002
@@ -66,13 +66,13 @@ WALL_HALF = (0.05, 0.4, 0.05)
 BIN_HALF = (0.05, 0.05, 0.003)
 BIN_CENTER = (1.5, 0.75, 0.5 + 0.003)  # a thin box resting on the wall top
 BIN_RANGE = 0.05                  # bin y offset U(-0.05, 0.05)
-# Decision (spec §5.1): the wrist camera sits this far above the fingertip midpoint, looking
-# down. With 7.7 cm fingers it is then 2.3 cm above the fingers' upper ends: open fingers are out
-# of view (the table between them is seen), closed fingers fill the view but for the gap between
-# them, and a grasped cube fills it completely. blind_pick keeps it: its wrist camera is
+# Decision (docs/tasks.md §5.1): the wrist camera sits this far above the fingertip midpoint,
+# looking down. With 7.7 cm fingers it is then 2.3 cm above the fingers' upper ends: open fingers
+# are out of view (the table between them is seen), closed fingers fill the view but for the gap
+# between them, and a grasped cube fills it completely. blind_pick keeps it: its wrist camera is
 # privileged and is meant to see between the fingers. The pick-and-place tasks mount it higher
-# (pick_place.PICK_PLACE_WRIST_CAMERA_HEIGHT), because their wrist view must show the bin while
-# the cube is carried. Config.wrist_camera_height changes it per task.
+# (pick_place.PICK_PLACE_WRIST_CAMERA_HEIGHT), because their wrist view must show the bin while the
+# cube is carried. Config.wrist_camera_height changes it per task.
 WRIST_CAMERA_HEIGHT = 0.10
 
 COLORS = {
@@ -100,7 +100,7 @@ BLIND_PICK_CAMERAS = {
     "camera_side": CameraPose((1.3, 0.4, 0.5)),
 }
 PICK_PLACE_CAMERAS = {
-    # Behind the wall: sees the bin, not the cube. Deviation: the spec's z 0.60 lets the camera
+    # Behind the wall: sees the bin, not the cube. Deviation: the recorded z 0.60 lets the camera
     # see over the wall's far top edge (x 1.45, z 0.50) onto the top face of a cube whose
     # centre is at x < 1.30 (half the reset range: a 1-2 pixel strip). At z 0.56 the far top edge
     # of the farthest reset cube (x 1.205, z 0.45) lies 8 mm below the sight line over the wall.
@@ -294,10 +294,10 @@ def _pair(g1: str, g2: str, condim: int, friction, solref, solimp) -> str:
 
 
 def _contact_pairs(g: GripperDims, pick_place: bool) -> str:
-    """Explicit pairs only (spec §5.1, §5.8). A pair takes no parameters from its geoms, so the
-    values MuJoCo would mix from the two geoms are written out: friction = the larger of each,
-    solref/solimp = the mean of the gripper class's and MuJoCo's defaults. Box-box pairs use
-    condim 4 (one MJX collision group; module docstring), the cube-floor pair condim 3."""
+    """Explicit pairs only (docs/tasks.md §5.1, §5.8). A pair takes no parameters from its geoms, so
+    the values MuJoCo would mix from the two geoms are written out: friction = the larger of each,
+    solref/solimp = the mean of the gripper class's and MuJoCo's defaults. Box-box pairs use condim
+    4 (one MJX collision group; module docstring), the cube-floor pair condim 3."""
     default_friction = (1.0, 1.0, 0.005, 0.0001, 0.0001)
     default_solref, default_solimp = (0.02, 1.0), (0.9, 0.95, 0.001)
     finger_friction = (g.finger_friction[0], g.finger_friction[0], g.finger_friction[1],

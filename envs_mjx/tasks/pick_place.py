@@ -1,4 +1,4 @@
-"""``wrist_pick_place`` and ``occluded_pick_place`` (spec/tasks.md §5.8-§5.10): pick the cube and
+"""``wrist_pick_place`` and ``occluded_pick_place`` (docs/tasks.md §5.8-§5.10): pick the cube and
 place it in a bin standing on a wall at the table's far edge. The two tasks differ only in which
 64x64 cameras are target and which are privileged. Scene, gripper and cameras:
 ``envs_mjx.tasks.gripper``.
@@ -23,11 +23,12 @@ SUCCESS_REWARD = 300.0
 MID_SCALE, BIN_SCALE = 3.0, 4.0
 METRICS = ("success", "reach", "mid", "bin", "grasped", "latch", "goal_distance")
 
-# Deviation (issue 6): the spec mounts the wrist camera "as in blind_pick", 0.10 m above the
-# fingertips (gripper.WRIST_CAMERA_HEIGHT). There a grasped cube fills the whole 64x64 image, so
-# wrist_pick_place, whose target stream sees the scene only from the wrist (§5.9), could never
-# see the bin while carrying. Fractions of the wrist image (bin / cube / fingers; the rest is
-# table, wall and floor), on the scripted controller's states of tests/test_arm.py:
+# Deviation from blind_pick's wrist camera, 0.10 m above the fingertips
+# (gripper.WRIST_CAMERA_HEIGHT): there a grasped cube fills the whole 64x64 image, so
+# wrist_pick_place, whose target stream sees the scene only from the wrist (docs/tasks.md
+# §5.9), could never see the bin while carrying. Fractions of the wrist image (bin / cube /
+# fingers; the rest is table, wall and floor), on the scripted controller's states of
+# tests/test_arm.py:
 #   mount height (m)                   0.10      0.12        0.14        0.18        0.22
 #   carrying, at the waypoint (z 0.60) 0 / 1 / 0 .07/.60/.12 .11/.38/.18 .13/.19/.14 .14/.12/.07
 #   carrying, straight over the bin    0 / 1 / 0 0  /.60/.12 0  /.38/.18 .02/.19/.14 .03/.12/.07
@@ -45,11 +46,11 @@ PICK_PLACE_WRIST_CAMERA_HEIGHT = 0.14
 
 def pick_place_reward(eef: jax.Array, obj: jax.Array, touching: jax.Array, goal: jax.Array,
                       latch: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, dict]:
-    """The staged reward of spec §5.8: reach; while both fingers touch the cube, mid = reach +
-    3 (1 - tanh(10 |p_obj - waypoint|)), and the latch is set once the cube's xy is within 5 cm of
-    the waypoint; while both touch and the latch is on, bin = mid + 4 (1 - tanh(10 |p_obj -
-    goal|)). r = the largest term that applies (the terms only add non-negative parts). Success
-    (cube xy within 4 cm of the goal, |dz| < 3 cm) pays 300 and ends the episode.
+    """The staged reward of docs/tasks.md §5.8: reach; while both fingers touch the cube,
+    mid = reach + 3 (1 - tanh(10 |p_obj - waypoint|)), and the latch is set once the cube's xy is
+    within 5 cm of the waypoint; while both touch and the latch is on, bin = mid + 4 (1 - tanh(10
+    |p_obj - goal|)). r = the largest term that applies (the terms only add non-negative parts).
+    Success (cube xy within 4 cm of the goal, |dz| < 3 cm) pays 300 and ends the episode.
     Returns (reward, success, new latch, metrics)."""
     waypoint = jnp.asarray(WAYPOINT)
     grasped = jnp.all(touching > 0)

@@ -1,4 +1,4 @@
-"""The Shadow Hand in MJX, shared by ``blind_cube`` and ``blind_pen`` (tasks.md §5.4-§5.6).
+"""The Shadow Hand in MJX, shared by ``blind_cube`` and ``blind_pen`` (docs/tasks.md §5.4-§5.6).
 
 The model is Gymnasium-Robotics' touch-sensor hand scene, read from the pinned wheel
 (:mod:`envs_mjx.assets`) and edited in code with ``mujoco.MjSpec`` for MJX's JAX backend:
@@ -86,12 +86,12 @@ TOUCH_REGIONS: tuple[tuple[str, tuple[str, ...]], ...] = (
 class HandConfig:
     """Settings shared by the hand tasks (each task's ``Config`` subclasses this)."""
 
-    # 92 native sensors | 20 coarse regions (tasks.md §5.4). The 92 stay: on an H100 at 1024
+    # 92 native sensors | 20 coarse regions (docs/tasks.md §5.4). The 92 stay: on an H100 at 1024
     # envs they add 0.3% to the step (8,316 vs 8,338 env steps/s without touch, 2026-12-13),
     # far under the 25% that would switch to the regions.
     touch_regions: int = 92
     episode_length: int = 100
-    solver_iterations: int = 10  # tasks.md §5.4 decision (original: 20; tests compare the two)
+    solver_iterations: int = 10  # docs/tasks.md §5.4 decision (original: 20; tests compare the two)
     ls_iterations: int = 10
     max_contact_points: int = 40  # per condim group; 40 hand-object + 20 hand-hand slots
     reset_bank_size: int = 4096
@@ -473,7 +473,7 @@ def is_unstable(qpos: jax.Array, qvel: jax.Array) -> jax.Array:
 
 
 class ShadowHandTask(Env):
-    """Rotate an object in the Shadow Hand to a goal orientation (tasks.md §5.4).
+    """Rotate an object in the Shadow Hand to a goal orientation (docs/tasks.md §5.4).
 
     Subclasses set ``scene_file``, ``camera`` (position, look-at) and implement
     ``start_rotation`` (numpy, for the reset bank), ``sample_goal_quat`` and
