@@ -44,7 +44,7 @@ def test_resume_truncates_jsonl_and_purges_tensorboard_after_the_checkpoint(tmp_
         resumed_files = [f for f in files if "resumed_at_21" in f.name]
         assert len(resumed_files) == 1, files
         events = read_events(resumed_files[0])
-        # the marker TensorBoard purges by: a session start at the first stale step
+        # the marker TensorBoard purges by: a SessionLog START at the first stale step
         starts = [e.step for e in events if e.HasField("session_log")
                   and e.session_log.status == event_pb2.SessionLog.START]
         assert starts == [21]
