@@ -193,7 +193,7 @@ METHODS = tuple(METHOD_PRESETS)
 
 
 def validate_method(method: MethodConfig) -> None:
-    """Reject switch combinations the spec calls invalid (§4.4, §6.1)."""
+    """Reject inconsistent switch combinations (docs/algorithm.md §4.4, §6.1)."""
     def fail(msg):
         raise ValueError(f"invalid method config {method.name!r}: {msg}")
 

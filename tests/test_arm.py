@@ -211,7 +211,7 @@ def c_start(model, ids, cube_xy, bin_dy=0.0):
 
 
 def c_control_step(model, ids, data, action, high):
-    """The spec's control law, written again in NumPy, then 20 C MuJoCo steps."""
+    """The control law of docs/tasks.md §5.1, written again in NumPy, then 20 C MuJoCo steps."""
     grip = data.site_xpos[ids.grip_site].copy()
     delta = np.clip(grip + 0.05 * action[:3], (1.1, 0.44, 0.42), high) - grip
     data.mocap_pos[ids.gripper_mocap] = data.xpos[ids.gripper_body] + delta
@@ -259,7 +259,7 @@ def test_models_compile_for_mjx_with_materials_and_fetch_dimensions():
         assert model.npair == (10 if pick_place else 6)
         assert not np.any(model.geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER)
         assert not np.any(model.geom_contype | model.geom_conaffinity)   # explicit pairs only
-        # the grip site starts where the spec says, with the gripper pointing down
+        # the grip site starts where docs/tasks.md §5.1 says, with the gripper pointing down
         data = mujoco.MjData(model)
         mujoco.mj_forward(model, data)
         np.testing.assert_allclose(data.site_xpos[scene.ids.grip_site], gripper.GRIP_START,
@@ -463,7 +463,7 @@ def test_wrist_camera_shows_the_bin_while_carrying_the_cube():
     cube_fraction = (geom_ids == model.geom("cube").id).mean(axis=(1, 2)).reshape(2, -1)
     assert np.all(bin_fraction[0] > WRIST_BIN_FRACTION), bin_fraction
     assert np.all(cube_fraction[0] > 0.2)   # the grasped cube is in view too
-    np.testing.assert_array_equal(bin_fraction[1], 0.0)    # the spec's mount: no bin ...
+    np.testing.assert_array_equal(bin_fraction[1], 0.0)    # blind_pick's mount: no bin ...
     np.testing.assert_array_equal(cube_fraction[1], 1.0)   # ... only the cube
 
 

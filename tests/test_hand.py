@@ -429,7 +429,7 @@ def test_euler_and_pen_distance_follow_gymnasium_robotics():
     np.testing.assert_allclose(shadow_hand.euler_to_quat(jnp.asarray(euler)),
                                rotations.euler2quat(euler), atol=2e-6)
     # the original's _goal_distance with ignore_z_target_rotation (object takes the goal's z),
-    # taken with |w| as the spec's d_rot
+    # taken with |w| as docs/tasks.md §5.4's d_rot
     euler_a, euler_b = rotations.quat2euler(q_object), rotations.quat2euler(q_goal)
     euler_a[:, 2] = euler_b[:, 2]
     diff = rotations.quat_mul(rotations.euler2quat(euler_a), rotations.quat_conjugate(q_goal))
