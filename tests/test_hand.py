@@ -1,4 +1,4 @@
-"""The Shadow Hand tasks ``blind_cube`` and ``blind_pen`` (tasks.md §5.4-§5.6), on CPU.
+"""The Shadow Hand tasks ``blind_cube`` and ``blind_pen`` (docs/tasks.md §5.4-§5.6), on CPU.
 
 The hand is slow to compile, so one jitted step function (the training-wrapped cube, batch 2)
 serves every dynamic test; touch sensing is checked on C MuJoCo states moved into MJX with
@@ -429,7 +429,7 @@ def test_euler_and_pen_distance_follow_gymnasium_robotics():
     np.testing.assert_allclose(shadow_hand.euler_to_quat(jnp.asarray(euler)),
                                rotations.euler2quat(euler), atol=2e-6)
     # the original's _goal_distance with ignore_z_target_rotation (object takes the goal's z),
-    # taken with |w| as the spec's d_rot
+    # taken with |w| as docs/tasks.md §5.4's d_rot
     euler_a, euler_b = rotations.quat2euler(q_object), rotations.quat2euler(q_goal)
     euler_a[:, 2] = euler_b[:, 2]
     diff = rotations.quat_mul(rotations.euler2quat(euler_a), rotations.quat_conjugate(q_goal))
