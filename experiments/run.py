@@ -53,7 +53,7 @@ BLOCKS: dict[str, dict[str, Any]] = {
         "agent.precision": "float32",
     },
     # Many parallel envs at the same train ratio: fewer sequential env steps per update. The
-    # spec's 4 envs leave the MJX tasks bound by env latency on a GPU (each batched step is 20
+    # paper's 4 envs leave the MJX tasks bound by env latency on a GPU (each batched step is 20
     # sequential physics substeps; an H100 ran the hand at 1024 envs in 126 ms a batched step,
     # 8,124 env steps/s), so such a run may be no faster than the paper's 4 CPU envs. The gain
     # of this block on a GPU is not measured yet.
@@ -314,7 +314,7 @@ def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
         details = "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed[:10])
         raise UsageError(f"{logdir} holds a run with a different config ({details}); resume "
                          f"with the original flags or choose another --logdir")
-    # The replay holds min(replay_size, steps) steps (spec §11), so a budget change below the
+    # The replay holds min(replay_size, steps) steps (docs/algorithm.md §11), so a budget change below the
     # replay size would change the stored arrays' shapes: refuse it with the reason.
     replay_size = new.get("run.replay_size")
     old_steps, new_steps = old.get("run.steps"), new.get("run.steps")

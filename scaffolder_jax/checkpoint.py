@@ -21,9 +21,15 @@ from the restore target's shape, dtype and sharding.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
+import os
 import pathlib
 import shutil
+import sys
+import tempfile
+import time
 
 import jax
 import jax.numpy as jnp
@@ -61,6 +67,27 @@ def first_line(error: BaseException, limit: int = 160) -> str:
     text = (str(error).strip().splitlines() or [""])[0]
     text = text if len(text) <= limit else text[:limit - 3] + "..."
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+@contextlib.contextmanager
+def stderr_held_back():
+    """Send everything written to file descriptor 2 (Python's and native code's) to a
+    temporary file while the block runs; yields a list that then holds the text. A failed
+    orbax read prints hundreds of lines from tensorstore's threads (an event loop closed under
+    pending reads) that say nothing the one-line report does not."""
+    written: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield written
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            held.seek(0)
+            written.append(held.read().decode(errors="replace"))
 
 
 def abstract_like(tree, sharding: jax.sharding.Sharding | None = None):
@@ -138,22 +165,33 @@ class Checkpointer:
 
     def restore_latest(self, abstract_state, log=print):
         """The newest checkpoint that loads, falling back to older ones; each that fails is
-        reported via ``log`` in one line. Raises :class:`CheckpointError` if none loads."""
-        failures = []
-        for step in reversed(self.all_steps()):
-            try:
-                state = self.restore(abstract_state, step)
-            except Exception as error:  # noqa: BLE001 - any read failure: try an older one
-                failures.append((step, first_line(error)))
-                continue
-            for bad, why in failures:
-                log(f"warning: the checkpoint {self.directory / str(bad)} could not be read "
-                    f"({why}); resuming from the one at step {step} instead")
-            return step, state
-        raise CheckpointError(
-            f"no checkpoint in {self.directory} could be read ("
-            + "; ".join(f"step {bad}: {why}" for bad, why in failures) + "); move the "
-            f"folder away to start the run over, or restore it from a backup")
+        reported via ``log`` in one line. Raises :class:`CheckpointError` if none loads.
+
+        While a read fails, and while reads go on after one failed, orbax's native threads
+        print hundreds of lines of tracebacks (callbacks into an event loop closed under
+        pending reads): stderr is held back meanwhile and dropped if a read failed."""
+        failures, found = [], None
+        with stderr_held_back() as written:
+            for step in reversed(self.all_steps()):
+                try:
+                    found = step, self.restore(abstract_state, step)
+                    break
+                except Exception as error:  # noqa: BLE001 - any read failure: try an older one
+                    failures.append((step, first_line(error)))
+            if failures:
+                gc.collect()      # the failed reads' tasks report themselves when collected
+                time.sleep(0.2)   # and their threads' last callbacks land
+        if not failures:
+            sys.stderr.write("".join(written))   # a clean read's messages are not lost
+        if found is None:
+            raise CheckpointError(
+                f"no checkpoint in {self.directory} could be read ("
+                + "; ".join(f"step {bad}: {why}" for bad, why in failures) + "); move the "
+                f"folder away to start the run over, or restore it from a backup")
+        for bad, why in failures:
+            log(f"warning: the checkpoint {self.directory / str(bad)} could not be read "
+                f"({why}); resuming from the one at step {found[0]} instead")
+        return found
 
     def restore(self, abstract_state, step: int | None = None):
         """The checkpoint at ``step`` (default: the newest), shaped like ``abstract_state``

@@ -4,7 +4,7 @@ Files under the logdir:
 - ``metrics.jsonl``: one line per chunk and seed: ``{"step", "seed", <metric>: value, ...}``.
 - ``scores.jsonl``: one line per evaluation, policy and seed: ``{"step", "seed", "policy",
   "score", "return", "length", "episode_scores": [...]}`` (the mean over the eval episodes is
-  computed here explicitly, spec §5.5).
+  computed here explicitly, docs/algorithm.md §5.5).
 - ``tb/seed_<k>/`` and ``tb/mean/``: TensorBoard events per seed and averaged over seeds.
 - ``videos/<policy>_<step>.gif``: evaluation videos (GIF: needs only Pillow).
 

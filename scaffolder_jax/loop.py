@@ -14,12 +14,13 @@ One chunk (``make_train_chunk``) is, per seed::
         collect: scan over K batched env steps (act with pi+ or pi- per env, insert, env.step)
         learn:   scan over U updates (sample B windows of T steps, Agent.update)
 
-K and U follow the train ratio exactly (spec §5.3): replayed steps per env step
+K and U follow the train ratio exactly (docs/algorithm.md §5.3): replayed steps per env step
 ``U * B * T / (K * N) == train_ratio`` with the smallest integer K (``make_schedule``). Before the
 first chunk a prefill with uniformly random actions fills the replay with at least ``B * T``
 windows; prefill steps count toward the budget but not toward the train-ratio phase.
 
-Collection (spec §5.1-5.2): every env step yields one transition ``o_t, a_t, r_t, flags``; at an
+Collection (docs/algorithm.md §5.1-5.2): every env step yields one transition
+``o_t, a_t, r_t, flags``; at an
 ``is_last`` step the action is not executed (delayed auto-reset) and a zero action is stored. Each
 env carries a flag ``explore`` (True: pi+ drives its current episode) that flips at each of its
 episode ends; even env indices start with pi+. ``expl_until`` forces pi+ everywhere before that
@@ -153,7 +154,8 @@ class Schedule:
 
 def make_schedule(run: RunConfig, batch_size: int, batch_length: int) -> Schedule:
     """K = the smallest number of batched env steps for which N*K*ratio/(B*T) updates is a whole
-    number U (spec §5.3: ratio 512, 4 envs -> K=1, U=2; ratio 16 -> K=16, U=1)."""
+    number U (docs/algorithm.md §5.3: ratio 512, 4 envs -> K=1, U=2; ratio 16 -> K=16,
+    U=1)."""
     ratio = fractions.Fraction(run.train_ratio).limit_denominator(1000)
     per_batched_step = run.num_envs * ratio / (batch_size * batch_length)
     steps, updates = per_batched_step.denominator, per_batched_step.numerator
@@ -419,7 +421,8 @@ def _state_jit(setup: Setup, fn, in_rest=(), out_rest=None):
 
 
 def make_prefill(setup: Setup):
-    """jit(over seeds, `_over_seeds`) of the random-action prefill (spec §5.3 step 1)."""
+    """jit(over seeds, `_over_seeds`) of the random-action prefill (docs/algorithm.md §5.3,
+    step 1)."""
     return _state_jit(setup, _over_seeds(functools.partial(_prefill_one, setup)))
 
 
