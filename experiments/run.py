@@ -480,8 +480,9 @@ def prepare(experiment: Experiment, argv: list[str]):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Exit codes: 0 done, 2 bad input (one message, no traceback), 128 + the signal number
-    after SIGINT (130) or SIGTERM (143) stopped the run with a checkpoint."""
+    """Exit codes: 0 done, 1 training diverged (too many non-finite updates in a row), 2 bad
+    input (one message, no traceback), 128 + the signal number after SIGINT (130) or SIGTERM
+    (143) stopped the run with a checkpoint."""
     from scaffolder_jax import distributed
 
     distributed.initialize()  # several hosts: join them before anything touches a device
@@ -499,6 +500,9 @@ def main(argv: list[str] | None = None) -> int:
     except checkpoint_lib.CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except FloatingPointError as error:   # the loop's non-finite guard: a reason, not a bug
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -112,6 +112,9 @@ def test_resume_refuses_a_budget_change_that_would_resize_the_replay(tmp_path):
     original = cli.parse_args(base + ["--steps=110"])
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(cli.to_plain(original)))
+    # no finished checkpoint yet (a kill before the first save): a fresh run, any config goes
+    cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=5000"]))
+    (tmp_path / "checkpoints" / "110").mkdir()
     with pytest.raises(cli.UsageError, match="resize the replay"):
         cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=5000"]))
     cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=110"]))  # same: fine
