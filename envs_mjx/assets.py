@@ -1,17 +1,24 @@
-"""Third-party model files: read from the pinned gymnasium-robotics wheel, or an exported copy.
+"""Third-party model files: read from the pinned gymnasium-robotics and gymnasium wheels, or an
+exported copy.
 
-The suite never imports ``gymnasium_robotics`` and never downloads anything: it reads the MJCF
-files that the installed *distribution* ships (found with ``importlib.metadata``, so the
-package's own imports never run) and edits them in code with ``mujoco.MjSpec``. No third-party
-XML or mesh is committed to this repository.
+The suite never imports ``gymnasium_robotics`` or ``gymnasium`` and never downloads anything: it
+reads the MJCF files that the installed *distributions* ship (found with ``importlib.metadata``,
+so the packages' own imports never run) and edits them in code with ``mujoco.MjSpec``. No
+third-party XML or mesh is committed to this repository.
+
+Two sources, both MIT-licensed: gymnasium-robotics (the Shadow Hand and Fetch models, with the
+asset notices of its ``LICENSE.md``) and gymnasium (``half_cheetah.xml``, Copyright (c) 2016
+OpenAI and (c) 2022 Farama Foundation). Paths of gymnasium's files start with ``gymnasium/``
+(:data:`GYMNASIUM_PREFIX`), e.g. ``path("gymnasium/half_cheetah.xml")``; every other path is
+relative to gymnasium-robotics' assets folder.
 
 A host without that distribution (e.g. a bare GPU box) gets the files from a folder made by::
 
     python -m envs_mjx.assets export DIR
 
 on a machine that has it, then points the suite at that folder with ``SCAFFOLDER_ASSETS=DIR``.
-The export copies only :data:`SUITE_FILES` (about 2 MB) with both licence files and a
-``MANIFEST.json`` naming the source version and each file's SHA-256.
+The export copies only :data:`SUITE_FILES` and :data:`GYMNASIUM_FILES` (about 2 MB) with the
+licence files and a ``MANIFEST.json`` naming the source versions and each file's SHA-256.
 """
 
 from __future__ import annotations
@@ -52,21 +59,40 @@ SUITE_FILES = (
     "textures/block.png",
 )
 
+# The second source: gymnasium's MuJoCo models (blind_locomotion's HalfCheetah). Its files are
+# addressed, and exported, under GYMNASIUM_PREFIX, next to gymnasium-robotics' folders.
+GYMNASIUM = "gymnasium"
+GYMNASIUM_VERSION = "1.4.0"
+GYMNASIUM_PREFIX = "gymnasium/"
+_GYMNASIUM_ASSETS = "gymnasium/envs/mujoco/assets"
+_GYMNASIUM_WHEEL_LICENSE = "gymnasium-{version}.dist-info/licenses/LICENSE"
+GYMNASIUM_LICENSE = "LICENSE.gymnasium"  # gymnasium's MIT licence, in the export
+GYMNASIUM_FILES = ("half_cheetah.xml",)   # relative to gymnasium's assets folder
 
-def _wheel_root() -> pathlib.Path:
+
+def _installed_root(name: str, version: str, assets_folder: str) -> pathlib.Path:
+    """The assets folder of the installed distribution ``name``, which must be ``version``."""
     try:
-        dist = importlib.metadata.distribution(DISTRIBUTION)
+        dist = importlib.metadata.distribution(name)
     except importlib.metadata.PackageNotFoundError:
         raise FileNotFoundError(
-            f"the {DISTRIBUTION} distribution is not installed and {ENV_VAR} is not set. Either "
-            f"`pip install {DISTRIBUTION}=={PINNED_VERSION}`, or on a machine that has it run "
+            f"the {name} distribution is not installed and {ENV_VAR} is not set. Either "
+            f"`pip install {name}=={version}`, or on a machine that has it run "
             f"`python -m envs_mjx.assets export DIR`, copy DIR here and set {ENV_VAR}=DIR"
         ) from None
-    if dist.version != PINNED_VERSION:
-        raise RuntimeError(f"{DISTRIBUTION} {dist.version} is installed but the suite is pinned "
-                           f"to {PINNED_VERSION} (its models differ between releases); install "
-                           f"{DISTRIBUTION}=={PINNED_VERSION} or set {ENV_VAR}")
-    return pathlib.Path(dist.locate_file(_WHEEL_ASSETS))
+    if dist.version != version:
+        raise RuntimeError(f"{name} {dist.version} is installed but the suite is pinned "
+                           f"to {version} (its models differ between releases); install "
+                           f"{name}=={version} or set {ENV_VAR}")
+    return pathlib.Path(dist.locate_file(assets_folder))
+
+
+def _wheel_root() -> pathlib.Path:
+    return _installed_root(DISTRIBUTION, PINNED_VERSION, _WHEEL_ASSETS)
+
+
+def _gymnasium_root() -> pathlib.Path:
+    return _installed_root(GYMNASIUM, GYMNASIUM_VERSION, _GYMNASIUM_ASSETS)
 
 
 def root() -> pathlib.Path:
@@ -83,12 +109,20 @@ def root() -> pathlib.Path:
 
 
 def path(relative: str) -> pathlib.Path:
-    """The absolute path of one asset file, e.g. ``path("hand/shared.xml")``."""
-    location = root() / relative
+    """The absolute path of one asset file, e.g. ``path("hand/shared.xml")`` or
+    ``path("gymnasium/half_cheetah.xml")``."""
+    exported = bool(os.environ.get(ENV_VAR))
+    from_gymnasium = relative.startswith(GYMNASIUM_PREFIX)
+    if from_gymnasium and not exported:
+        location = _gymnasium_root() / relative.removeprefix(GYMNASIUM_PREFIX)
+    else:
+        location = root() / relative
     if not location.is_file():
-        source = f"{ENV_VAR}={os.environ[ENV_VAR]}" if os.environ.get(ENV_VAR) else DISTRIBUTION
+        source = (f"{ENV_VAR}={os.environ[ENV_VAR]}" if exported
+                  else GYMNASIUM if from_gymnasium else DISTRIBUTION)
+        names = SUITE_FILES + tuple(GYMNASIUM_PREFIX + f for f in GYMNASIUM_FILES)
         raise FileNotFoundError(f"asset {relative!r} not found in {source} ({location}); the "
-                                f"suite's files are {', '.join(SUITE_FILES)}")
+                                f"suite's files are {', '.join(names)}")
     return location
 
 
@@ -119,12 +153,23 @@ def export(directory: str | os.PathLike) -> list[pathlib.Path]:
         destination.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(source / relative, destination)
         copied.append(destination)
+    gymnasium_source = _gymnasium_root()
+    for relative in GYMNASIUM_FILES:
+        destination = target / (GYMNASIUM_PREFIX + relative)
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(gymnasium_source / relative, destination)
+        copied.append(destination)
     version = importlib.metadata.version(DISTRIBUTION)
-    licence = pathlib.Path(importlib.metadata.distribution(DISTRIBUTION).locate_file(
-        _WHEEL_LICENSE.format(version=version)))
-    shutil.copyfile(licence, target / PACKAGE_LICENSE)
-    copied.append(target / PACKAGE_LICENSE)
+    for name, wheel_licence, exported_licence in (
+            (DISTRIBUTION, _WHEEL_LICENSE, PACKAGE_LICENSE),
+            (GYMNASIUM, _GYMNASIUM_WHEEL_LICENSE, GYMNASIUM_LICENSE)):
+        licence = pathlib.Path(importlib.metadata.distribution(name).locate_file(
+            wheel_licence.format(version=importlib.metadata.version(name))))
+        shutil.copyfile(licence, target / exported_licence)
+        copied.append(target / exported_licence)
     manifest = {"source": f"{DISTRIBUTION}=={version}",
+                "sources": [f"{DISTRIBUTION}=={version}",
+                            f"{GYMNASIUM}=={importlib.metadata.version(GYMNASIUM)}"],
                 "files": {p.relative_to(target).as_posix(): _sha256(p) for p in copied}}
     (target / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return copied + [target / MANIFEST]
