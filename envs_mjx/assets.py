@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command", required=True)
     export_cmd = commands.add_parser("export", help="copy the suite's asset files into DIR")
     export_cmd.add_argument("directory", metavar="DIR")
-    commands.add_parser("where", help="print the folder assets are read from")
+    commands.add_parser("where", help="print the folders assets are read from")
     args = parser.parse_args(argv)
     if args.command == "export":
         files = export(args.directory)
@@ -190,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
               f"use them with {ENV_VAR}={pathlib.Path(args.directory).resolve()}")
     else:
         print(root())
+        if not os.environ.get(ENV_VAR):   # an exported folder holds gymnasium's files too
+            print(_gymnasium_root())
     return 0
 
 
