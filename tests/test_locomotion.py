@@ -146,7 +146,7 @@ def test_model_is_mjx_ready_with_the_original_cheetah(task):
     # masses and inertias as the unedited file gives them (settotalmass 14 kg)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")   # the file's deprecated settotalmass
-        original = mujoco.MjModel.from_xml_path(str(assets.path(loco.MODEL_FILE)))
+        original = mujoco.MjSpec.from_file(str(assets.path(loco.MODEL_FILE))).compile()
     bodies = original.nbody
     np.testing.assert_allclose(m.body_mass[:bodies], original.body_mass, rtol=1e-12)
     np.testing.assert_allclose(m.body_inertia[:bodies], original.body_inertia, rtol=1e-12)
