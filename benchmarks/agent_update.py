@@ -100,14 +100,13 @@ def measure(env_name, method, size, seeds, precision, iters):
         return update(states, batch, keys, env_steps)[0]
 
     times = []
-    with common.device_turn():
-        start = time.perf_counter()
-        states = jax.block_until_ready(run(states))  # warm-up
-        compile_s += time.perf_counter() - start
-        for _ in range(iters):
-            begin = time.perf_counter()
-            states = jax.block_until_ready(run(states))
-            times.append(time.perf_counter() - begin)
+    start = time.perf_counter()
+    states = jax.block_until_ready(run(states))  # warm-up
+    compile_s += time.perf_counter() - start
+    for _ in range(iters):
+        begin = time.perf_counter()
+        states = jax.block_until_ready(run(states))
+        times.append(time.perf_counter() - begin)
     update_s = statistics.median(times)
 
     num_envs = TASK_SETTINGS[env_name].num_envs if env_name in TASK_SETTINGS else 4
@@ -124,7 +123,8 @@ def measure(env_name, method, size, seeds, precision, iters):
             "peak_mem_gb": common.peak_memory_gb(), "batch": [config.batch_size,
                                                               config.batch_length],
             "imag_horizon": config.imag_horizon, "device": jax.devices()[0].device_kind,
-            "git_sha": common.git_sha(), "command_line": common.command_line()}
+            "date": common.utc_date(), "card": common.card_name(), "bench": "agent_update",
+            "git_sha": common.git_sha(), "command": common.command_line()}
 
 
 def main(argv=None):

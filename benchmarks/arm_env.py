@@ -10,18 +10,17 @@ further runs (``block_until_ready``) and reports the fastest. One env step is 20
 (25 Hz control) plus, in the ``cameras`` variant, every camera of the task (three 32x32 images
 for blind_pick, three 64x64 for the pick-and-place tasks; auto-resets render their first frame
 too). The ``physics`` variant is the same env with ``render_cameras=False`` (zero images), which
-splits the step time into physics and rendering. Each result is one JSON line, printed and
-appended to DIR/arm_env.jsonl as soon as it is measured.
+splits the step time into physics and rendering. Each result is one JSON line (``"bench":
+"arm_env"``), printed and appended to ``DIR/<date>-<card>.jsonl`` (benchmarks.common) as soon
+as it is measured.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime
 import json
 import pathlib
-import shlex
 import sys
 import time
 
@@ -47,11 +46,9 @@ def measure(task: str, variant: str, num_envs: int, steps: int, repeats: int,
     return {**common.time_random_rollout(env, steps, repeats, spread), "env_build_s": build_s}
 
 
-def _emit(log: pathlib.Path, record: dict) -> None:
-    line = json.dumps(record)
-    print(line, flush=True)
-    with log.open("a") as handle:
-        handle.write(line + "\n")
+def _emit(path: pathlib.Path, record: dict) -> None:
+    print(json.dumps(record), flush=True)
+    common.append_record(record, path)
 
 
 def _parse_list(text: str, valid: tuple[str, ...], flag: str, parser) -> list[str]:
@@ -82,20 +79,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--envs takes comma-separated positive ints, got {args.envs!r}")
     if args.steps < 1 or args.repeats < 1 or min(env_counts) < 1:
         parser.error("--steps, --repeats and every --envs value must be positive")
-    args.out.mkdir(parents=True, exist_ok=True)
-    log = args.out / "arm_env.jsonl"
-    command = "python -m benchmarks.arm_env " + shlex.join(sys.argv[1:] if argv is None
-                                                            else argv)
-    card = jax.devices()[0].device_kind
+    path = common.results_path(args.out)
+    base = {"date": common.utc_date(), "card": common.card_name(), "bench": "arm_env",
+            "device_kind": jax.devices()[0].device_kind,
+            "command": common.command_line(argv, "benchmarks.arm_env"),
+            "git_sha": common.git_sha()}
     for task in tasks:
         for num_envs in env_counts:
             for variant in variants:
                 result = measure(task, variant, num_envs, args.steps, args.repeats, args.spread)
-                _emit(log, {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-                            "card": card, "env": task, "num_envs": num_envs,
-                            "cameras": variant == "cameras", "reset": args.reset, **result,
-                            "scan_steps": args.steps, "physics_steps_per_env_step": 20,
-                            "command": command})
+                _emit(path, {**base, "env": task, "num_envs": num_envs,
+                             "cameras": variant == "cameras", "reset": args.reset, **result,
+                             "scan_steps": args.steps, "physics_steps_per_env_step": 20})
     return 0
 
 

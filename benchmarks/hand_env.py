@@ -7,8 +7,8 @@ For every (touch variant, env count) it builds ``blind_cube`` through the traini
 (episode statistics, delayed auto-reset, vmap), jits one ``lax.scan`` of STEPS env steps with
 uniform random actions drawn inside the scan, runs it once to compile and warm up, then times
 REPEATS further runs (``block_until_ready``) and reports the fastest. One env step is 20 physics
-steps (25 Hz control). Each result is one JSON line, printed and appended to
-DIR/hand_env.jsonl as soon as it is measured.
+steps (25 Hz control). Each result is one JSON line (``"bench": "hand_env"``), printed and
+appended to ``DIR/<date>-<card>.jsonl`` (benchmarks.common) as soon as it is measured.
 
 Touch variants: ``92`` (the default, native TOUCH sensors), ``20`` (coarse regions) and
 ``none``: the 92-sensor env with its touch evaluation skipped (readings forced to zero), the
@@ -21,10 +21,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime
 import json
 import pathlib
-import shlex
 import sys
 import time
 
@@ -73,35 +71,29 @@ def main(argv: list[str] | None = None) -> int:
     if bad or args.steps < 1 or args.repeats < 1 or min(env_counts) < 1:
         parser.error(f"--touch takes a subset of {TOUCH_VARIANTS} (got {bad}); --steps, "
                      f"--repeats and --envs must be positive")
-    args.out.mkdir(parents=True, exist_ok=True)
-    log = args.out / "hand_env.jsonl"
-    command = "python -m benchmarks.hand_env " + shlex.join(sys.argv[1:] if argv is None
-                                                             else argv)
-    card = jax.devices()[0].device_kind
+    path = common.results_path(args.out)
+    base = {"date": common.utc_date(), "card": common.card_name(), "bench": "hand_env",
+            "device_kind": jax.devices()[0].device_kind, "env": "blind_cube",
+            "command": common.command_line(argv, "benchmarks.hand_env"),
+            "git_sha": common.git_sha()}
     speeds = {}
     for num_envs in env_counts:
         for touch in touches:
             result = measure(touch, num_envs, args.steps, args.repeats, args.spread)
             speeds[touch, num_envs] = result["steps_per_s"]
-            _emit(log, {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-                        "card": card, "env": "blind_cube", "num_envs": num_envs,
-                        "touch": touch, "reset": args.reset, **result, "scan_steps": args.steps,
-                        "physics_steps_per_env_step": 20, "command": command})
+            _emit(path, {**base, "num_envs": num_envs, "touch": touch, "reset": args.reset,
+                         **result, "scan_steps": args.steps, "physics_steps_per_env_step": 20})
         if "none" in touches:
             overhead = {t: speeds["none", num_envs] / speeds[t, num_envs] - 1
                         for t in touches if t != "none"}
-            _emit(log, {"date": datetime.datetime.now().isoformat(timespec="seconds"),
-                        "card": card, "env": "blind_cube", "num_envs": num_envs,
-                        "touch_overhead": overhead, "rule": "use touch_regions=20 if the 92 "
-                        "sensors' overhead exceeds 0.25", "command": command})
+            _emit(path, {**base, "num_envs": num_envs, "touch_overhead": overhead,
+                         "rule": "use touch_regions=20 if the 92 sensors' overhead exceeds 0.25"})
     return 0
 
 
-def _emit(log: pathlib.Path, record: dict) -> None:
-    line = json.dumps(record)
-    print(line, flush=True)
-    with log.open("a") as file:
-        file.write(line + "\n")
+def _emit(path: pathlib.Path, record: dict) -> None:
+    print(json.dumps(record), flush=True)
+    common.append_record(record, path)
 
 
 if __name__ == "__main__":

@@ -242,12 +242,11 @@ def measure_host(setup: loop.Setup, seconds: float, warmup_iters: int) -> dict:
     compile_s = sum(fn.seconds for fn in h.fns.values())
     compiled = {name: fn.cache_size() for name, fn in h.fns.items()}
     steps0, updates0, collect_s, learn_s = h.env_steps, h.updates, 0.0, 0.0
-    with common.device_turn():
-        start = time.perf_counter()
-        while time.perf_counter() - start < seconds or h.updates == updates0:
-            collect, learn = iteration(h)
-            collect_s, learn_s = collect_s + collect, learn_s + learn
-        elapsed = time.perf_counter() - start
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds or h.updates == updates0:
+        collect, learn = iteration(h)
+        collect_s, learn_s = collect_s + collect, learn_s + learn
+    elapsed = time.perf_counter() - start
     grown = [n for n, fn in h.fns.items() if fn.cache_size() != compiled[n]]
     if grown:
         raise RuntimeError(f"{grown} compiled again while being timed; the host numbers are "
@@ -270,16 +269,15 @@ def measure_fused(setup: loop.Setup, seconds: float) -> dict:
     start = time.perf_counter()
     chunk = loop.make_train_chunk(setup).lower(state, iters).compile()
     compile_s = time.perf_counter() - start
-    with common.device_turn():
+    state, _ = chunk(state, iters)
+    before = loop.host_counters(state)
+    start = time.perf_counter()
+    chunks = 0
+    while time.perf_counter() - start < seconds or chunks == 0:
         state, _ = chunk(state, iters)
-        before = loop.host_counters(state)
-        start = time.perf_counter()
-        chunks = 0
-        while time.perf_counter() - start < seconds or chunks == 0:
-            state, _ = chunk(state, iters)
-            after = loop.host_counters(state)  # the host sync each training chunk also makes
-            chunks += 1
-        elapsed = time.perf_counter() - start
+        after = loop.host_counters(state)  # the host sync each training chunk also makes
+        chunks += 1
+    elapsed = time.perf_counter() - start
     env_steps = int(after["env_steps"][0] - before["env_steps"][0])
     updates = int(after["updates"][0] - before["updates"][0])  # counts every update run
     return {"env_steps_per_s": env_steps / elapsed, "updates_per_s": updates / elapsed,

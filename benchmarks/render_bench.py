@@ -5,7 +5,8 @@
 
 For every scene it times one camera at SIZE x SIZE for ENVS worlds with each method, and (for
 task scenes) all of the task's cameras together, as the task renders them every step. Each
-result is one JSON line, printed and appended to DIR/render_bench.jsonl. ``frames_per_s`` counts
+result is one JSON line (``"bench": "render"``), printed and appended to
+``DIR/<date>-<card>.jsonl`` (benchmarks.common). ``frames_per_s`` counts
 single-camera images; ``env_steps_per_s`` is worlds rendered per second (all listed cameras).
 
 Scenes: ``test`` is a built-in primitive scene shaped like the pick-and-place table (15 geoms);
@@ -28,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from benchmarks import common
 
 with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import notes to stdout
     from mujoco import mjx
@@ -87,12 +90,14 @@ def _resized(mj_model, cameras: dict, size: int, method: str) -> dict:
 def _test_scene(envs: int):
     mj_model = mujoco.MjModel.from_xml_string(TEST_SCENE)
     mjx_model = mjx.put_model(mj_model)
-    data = mjx.forward(mjx_model, mjx.make_data(mjx_model))
+    # jitted: run op by op, mjx.forward would compile each of its many small ops
+    forward = jax.jit(mjx.forward)
+    data = forward(mjx_model, mjx.make_data(mjx_model))
     # different cube / gripper positions per world so no two images are alike
     offsets = jax.random.uniform(jax.random.key(0), (envs, 2, 3), minval=-0.05, maxval=0.05)
     qpos = jnp.broadcast_to(data.qpos, (envs, mj_model.nq))
     qpos = qpos.at[:, 0:3].add(offsets[:, 0]).at[:, 7:10].add(offsets[:, 1])
-    batch = jax.vmap(lambda q: mjx.forward(mjx_model, data.replace(qpos=q)))(qpos)
+    batch = jax.jit(jax.vmap(lambda q: mjx.forward(mjx_model, data.replace(qpos=q))))(qpos)
     camera = render.Camera(mj_model, render.CameraConfig("front", 64, 64))
     return mj_model, mjx_model, batch, {"front": camera}
 
@@ -187,13 +192,15 @@ def main(argv=None):
     unknown = sorted(set(args.methods) - set(render.METHODS))
     if unknown:
         parser.error(f"unknown method(s) {unknown}; valid: {list(render.METHODS)}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    with open(args.out / "render_bench.jsonl", "a") as sink:
-        for scene in (s for s in args.scenes.split(",") if s):
-            for record in _scene_records(scene, args):
-                line = json.dumps(record, default=lambda x: np.asarray(x).tolist())
-                print(line, flush=True)
-                sink.write(line + "\n")
+    path = common.results_path(args.out)
+    base = {"date": common.utc_date(), "card": common.card_name(),
+            "command": common.command_line(argv, "benchmarks.render_bench"),
+            "git_sha": common.git_sha()}
+    for scene in (s for s in args.scenes.split(",") if s):
+        for record in _scene_records(scene, args):
+            line = json.dumps({**base, **record}, default=lambda x: np.asarray(x).tolist())
+            print(line, flush=True)
+            common.append_record(json.loads(line), path)
 
 
 if __name__ == "__main__":

@@ -195,7 +195,7 @@ def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: i
     two rollouts of one fused scan), all scans unrolling
     ``unroll`` steps per loop iteration, the observe scan's weight gradients placed as
     ``config.rssm.hoist_weight_grads`` says. All eight scans (each forward, and forward+backward)
-    compile first, then are timed in one device turn (benchmarks.common.device_turn)."""
+    compile first, then are timed one after another, so no compile runs beside a timing."""
     rssm = make_rssm(config)
     params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), action_size, embed_size)
     batch, length, horizon = config.batch_size, config.batch_length, config.imag_horizon
@@ -217,12 +217,11 @@ def measure_size(config: config_lib.AgentConfig, action_size: int, embed_size: i
             timed.append((f"{name}_step{suffix}", compiled, args, steps, gflop))
             compile_s += compiled_in
     result = {}
-    with common.device_turn():
-        for key, compiled, args, steps, gflop in timed:
-            step_us = time_compiled(compiled, args, repeats) / steps * 1e6
-            # GFLOP per us: 1e9 FLOP / 1e-6 s = 1e15 FLOP/s = 1e3 TFLOP/s
-            result.update({f"{key}_us": step_us, f"{key}_gflop": gflop,
-                           f"{key}_tflops": gflop / step_us * 1e3})
+    for key, compiled, args, steps, gflop in timed:
+        step_us = time_compiled(compiled, args, repeats) / steps * 1e6
+        # GFLOP per us: 1e9 FLOP / 1e-6 s = 1e15 FLOP/s = 1e3 TFLOP/s
+        result.update({f"{key}_us": step_us, f"{key}_gflop": gflop,
+                       f"{key}_tflops": gflop / step_us * 1e3})
     result.update(obs_batch=batch, obs_steps=length, img_batch=batch * length,
                   img_steps=horizon, compile_s=compile_s)
     return result

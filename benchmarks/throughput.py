@@ -111,9 +111,8 @@ def _progress(message: str) -> None:
 
 def measure(setup, num_chunks: int) -> dict:
     """Compile as ``experiments.run`` does for a new run (evaluation and initialiser
-    included), initialise and prefill while the chunk compiles, then (in the device turn) one
-    untimed chunk and ``num_chunks`` timed ones. ``compile_s`` is the time to the end of the
-    first chunk, less any wait for the device turn."""
+    included), initialise and prefill while the chunk compiles, then one untimed chunk and
+    ``num_chunks`` timed ones. ``compile_s`` is the time to the end of the first chunk."""
     from scaffolder_jax import loop
 
     start = time.perf_counter()
@@ -128,19 +127,17 @@ def measure(setup, num_chunks: int) -> dict:
     chunk = compiled.chunk
     seeds = len(setup.run.seeds)
     schedule = setup.schedule
-    with common.device_turn() as waited:
-        state, _ = _block(chunk(state, full))
-        compile_s = time.perf_counter() - start - waited
-        _progress(f"first chunk done, time to first step {compile_s:.1f} s (waited {waited:.1f} s "
-                  f"for the device)")
-        timed = time.perf_counter()
-        for index in range(num_chunks):
-            state, outputs = chunk(state, full)
-            _block((state, outputs))
-            _progress(f"timed chunk {index + 1}/{num_chunks}: "
-                      f"{(index + 1) * schedule.chunk_updates * seeds / (time.perf_counter() - timed):.1f}"
-                      f" updates/s so far")
-        seconds = time.perf_counter() - timed
+    state, _ = _block(chunk(state, full))
+    compile_s = time.perf_counter() - start
+    _progress(f"first chunk done, time to first step {compile_s:.1f} s")
+    timed = time.perf_counter()
+    for index in range(num_chunks):
+        state, outputs = chunk(state, full)
+        _block((state, outputs))
+        _progress(f"timed chunk {index + 1}/{num_chunks}: "
+                  f"{(index + 1) * schedule.chunk_updates * seeds / (time.perf_counter() - timed):.1f}"
+                  f" updates/s so far")
+    seconds = time.perf_counter() - timed
     iteration_flops = count_flops(chunk_fn, state, np.int32(1))
     one_update = update_flops(setup, state)
     env_steps = schedule.chunk_env_steps * seeds * num_chunks

@@ -1,4 +1,4 @@
-"""Where one update's device time goes: a profiler trace of a few ``Agent.update`` calls, each
+"""Where one update's time on the card goes: a profiler trace of a few ``Agent.update`` calls, each
 kernel's time summed by the piece of the update it belongs to.
 
     python -m benchmarks.update_profile --out DIR [--env=blind_cube] [--method=scaffolder] \
@@ -239,19 +239,18 @@ def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
     def run(states):
         return update(states, batch, keys, env_steps)[0]
 
-    with common.device_turn():
-        for _ in range(2):  # warm-up: first-run allocations and autotuning stay out of the trace
-            states = jax.block_until_ready(run(states))
-        start = time.perf_counter()
-        for _ in range(iters):  # the update's time without the profiler's overhead
-            states = jax.block_until_ready(run(states))
-        untraced_s = (time.perf_counter() - start) / iters
-        try:
-            states, profile, wall_s = trace(run, states, iters)
-        except Exception as error:  # noqa: BLE001 - a host without the profiler's libraries
-            print(f"update_profile: no trace ({type(error).__name__}: {error})",
-                  file=sys.stderr, flush=True)
-            profile, wall_s, summary = None, untraced_s, {"profile_error": str(error)[:500]}
+    for _ in range(2):  # warm-up: first-run allocations and autotuning stay out of the trace
+        states = jax.block_until_ready(run(states))
+    start = time.perf_counter()
+    for _ in range(iters):  # the update's time without the profiler's overhead
+        states = jax.block_until_ready(run(states))
+    untraced_s = (time.perf_counter() - start) / iters
+    try:
+        states, profile, wall_s = trace(run, states, iters)
+    except Exception as error:  # noqa: BLE001 - a host without the profiler's libraries
+        print(f"update_profile: no trace ({type(error).__name__}: {error})",
+              file=sys.stderr, flush=True)
+        profile, wall_s, summary = None, untraced_s, {"profile_error": str(error)[:500]}
     if profile is not None:
         kernels = kernel_events(profile)
         summary = attribute(kernels, instructions, iters, top=top)
@@ -263,8 +262,8 @@ def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
             "hlo_instructions": len(instructions),
             "batch": [config.batch_size, config.batch_length],
             "imag_horizon": config.imag_horizon, "device": jax.devices()[0].device_kind,
-            "date": common.utc_date(), "card": common.card_name(),
-            "git_sha": common.git_sha(), "command_line": common.command_line()}
+            "date": common.utc_date(), "card": common.card_name(), "bench": "update_profile",
+            "git_sha": common.git_sha(), "command": common.command_line()}
 
 
 def report(record: dict) -> str:
