@@ -1,4 +1,5 @@
-"""CPU smoke test of benchmarks/compile_parts.py: records, the instruction count, bad input."""
+"""benchmarks/compile_parts.py: the instruction count, --lower_only, bad input (the records at
+the debug size are checked in test_benchmarks_suite.py)."""
 
 import json
 
@@ -38,26 +39,6 @@ def test_instruction_count_counts_every_instruction_line_and_nothing_else():
     assert compile_parts.hlo_instructions(_Text("")) is None
 
 
-def test_each_part_gets_one_record_with_its_own_times(tmp_path, capsys):
-    argv = ["--env=blind_nav", "--method=dreamerv3", "--configs=debug",
-            "--parts=env_step,act", f"--out={tmp_path}", f"--dump_hlo={tmp_path / 'hlo'}"]
-    assert compile_parts.main(argv) == 0
-    (path,) = tmp_path.glob("*.jsonl")
-    records = [json.loads(line) for line in path.read_text().splitlines()]
-    assert [r["part"] for r in records] == ["env_step", "act"]
-    for record in records:
-        assert (record["env"], record["method"], record["size"]) == ("blind_nav", "dreamerv3",
-                                                                     "debug")
-        assert record["lower_s"] > 0 and record["compile_s"] > 0
-        assert isinstance(record["hlo_instructions"], int) and record["hlo_instructions"] > 0
-        assert isinstance(record["xla_flags"], str) and record["card"] == "cpu"
-        assert record["num_envs"] == 2   # the debug block's env count
-        # --dump_hlo: the optimised module whose instructions were counted
-        dumped = (tmp_path / "hlo" / f"{record['part']}.hlo").read_text()
-        assert compile_parts.hlo_instructions(_Text(dumped)) == record["hlo_instructions"]
-    assert "| blind_nav | dreamerv3 | debug | act |" in capsys.readouterr().out
-
-
 def test_lower_only_lowers_each_part_and_compiles_none(tmp_path, monkeypatch):
     def no_compile(self, *args, **kwargs):
         raise AssertionError("--lower_only compiled a part")
@@ -72,24 +53,6 @@ def test_lower_only_lowers_each_part_and_compiles_none(tmp_path, monkeypatch):
     for record in records:
         assert record["lower_s"] > 0
         assert record["compile_s"] is None and record["hlo_instructions"] is None
-
-
-def test_the_compile_phase_is_timed_whole_with_the_cache_counts(tmp_path, capsys):
-    argv = ["--env=blind_nav", "--method=dreamerv3", "--configs=debug", "--parts=phase",
-            f"--out={tmp_path}"]
-    assert compile_parts.main(argv) == 0
-    (record,) = [json.loads(line) for line in next(tmp_path.glob("*.jsonl")).read_text()
-                 .splitlines()]
-    programs = ("chunk", "init", "evaluate", "prefill")
-    assert set(record["seconds"]) == {*programs, *(f"lower_{p}" for p in programs), "wall"}
-    assert record["lower_s"] == pytest.approx(sum(record["seconds"][f"lower_{p}"]
-                                                  for p in programs))
-    # the compiles overlap the lowerings after the chunk's, so the phase is shorter than the sum
-    every_lowering_and_compile = sum(v for k, v in record["seconds"].items() if k != "wall")
-    assert record["lower_s"] < record["wall_s"] <= every_lowering_and_compile
-    assert record["compile_cache_requests"] >= 4
-    assert 0 <= record["compile_cache_hits"] <= record["compile_cache_requests"]
-    assert "| phase |" in capsys.readouterr().out
 
 
 def test_phase_runs_alone(capsys):

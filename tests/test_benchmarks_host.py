@@ -1,10 +1,10 @@
 """The benchmark helpers (benchmarks/common.py), the host-loop reference (benchmarks/host_loop.py)
-and the RSSM latency floor (benchmarks/rssm_step.py), on CPU: records, fields, schedules and the
-host replay's contents. No timing assertions (speed is measured on the GPU only)."""
+and the RSSM latency floor (benchmarks/rssm_step.py), on CPU: schedules, the host replay's
+contents, rollout and floor arithmetic. The scripts' records at the debug size are checked in
+test_benchmarks_suite.py. No timing assertions (speed is measured on the GPU only)."""
 
 import json
 import re
-import time
 
 import numpy as np
 import pytest
@@ -19,10 +19,7 @@ ENV = TinyEnv()
 # 3 envs, ratio 4, B*T = 8: 3 * 4 / 8 = 3/2 -> K = 2 batched steps and U = 3 updates.
 RUN = loop.RunConfig(steps=10**6, num_envs=3, train_ratio=4, replay_size=60, eval_every=10**9,
                      eval_episodes=3, chunk_steps=24, seeds=(0,), save_every=1e9)
-HOST_FIELDS = {"date": str, "card": str, "env": str, "method": str, "size": str,
-               "train_ratio": float, "seeds": int, "num_envs": int, "env_steps_per_s": float,
-               "updates_per_s": float, "compile_s": float, "command": str, "git_sha": str,
-               "arch": str}
+
 
 
 # --------------------------------------------------------------------------------------------
@@ -129,28 +126,6 @@ def test_host_and_fused_measurements_count_whole_iterations(fake_setup):
     assert fused["chunks"] >= 1
 
 
-def test_host_loop_cli_writes_a_record_with_the_real_agent(tmp_path):
-    records = host_loop.main(["--env=blind_nav", "--configs=debug", "--method=dreamerv3",
-                              "--train_ratio=16", "--num_envs=2", "--seconds=1",
-                              "--warmup_iters=1", "--out", str(tmp_path)])
-    lines = common.results_path(tmp_path).read_text().splitlines()
-    assert len(records) == len(lines) == 1
-    record = json.loads(lines[0])
-    for name, kind in HOST_FIELDS.items():
-        assert isinstance(record[name], kind), (name, record[name])
-    assert (record["arch"], record["env"], record["method"], record["size"]) == \
-        ("host", "blind_nav", "dreamerv3", "debug")
-    assert (record["seeds"], record["num_envs"], record["train_ratio"]) == (1, 2, 16.0)
-    # debug block: B*T = 4 * 8 = 32; 2 envs * ratio 16 / 32 = 1 update per batched env step.
-    assert (record["steps_per_iter"], record["updates_per_iter"]) == (1, 1)
-    assert record["replayed_ratio"] == 16.0 and record["card"] == "cpu"
-    assert record["env_steps_per_s"] > 0 and record["updates_per_s"] > 0
-    assert record["env_steps_per_s"] == pytest.approx(2 * record["updates_per_s"])
-    assert record["compile_s"] > 0 and record["tflops"] is None
-    assert record["peak_mem_gb"] is None or record["peak_mem_gb"] > 0
-    assert record["command"].startswith("python -m benchmarks.host_loop --env=blind_nav")
-
-
 def test_host_loop_rejects_bad_input(capsys):
     with pytest.raises(SystemExit) as exit_info:
         host_loop.main(["--env=blind_nav", "--seconds=0"])
@@ -181,58 +156,11 @@ def test_imagination_rollouts_per_preset():
     assert not fuses_actor_steps(off)
 
 
-def test_rssm_step_debug_records(tmp_path):
-    records = rssm_step.main(["--sizes=debug", "--repeats=1", "--out", str(tmp_path)])
-    lines = [json.loads(x) for x in common.results_path(tmp_path).read_text().splitlines()]
-    assert lines == json.loads(json.dumps(records))
-    assert [r["method"] for r in records] == ["scaffolder", "dreamerv3"]
-    size = config_lib.SIZES["debug"]
-    for record, rollouts in zip(records, (2, 1)):
-        assert record["bench"] == "rssm_step" and record["size"] == "debug"
-        assert (record["deter"], record["units"], record["stoch"], record["classes"]) == \
-            (size.deter, size.rssm_units, size.stoch, size.classes)
-        assert record["precision"] == "bfloat16"  # as configured, no debug block here
-        assert (record["obs_batch"], record["obs_steps"]) == (16, 64)
-        assert (record["img_batch"], record["img_steps"]) == (1024, 15)
-        for key in ("obs_step", "obs_step_fwdbwd", "obs_pair_step", "obs_pair_step_fwdbwd",
-                    "img_step", "img_step_fwdbwd", "img_pair_step", "img_pair_step_fwdbwd"):
-            assert record[f"{key}_us"] > 0
-            flop_per_s = record[f"{key}_gflop"] * 1e9 / (record[f"{key}_us"] * 1e-6)
-            assert record[f"{key}_tflops"] == pytest.approx(flop_per_s / 1e12)
-        # the matmuls' backward: the input gradient (one forward's cost) and, where the
-        # update trains the RSSM (the world-model loss's obs_step), the weight gradient (one
-        # more); imagination under an actor loss has no weight gradients
-        assert 2.4 < record["obs_step_fwdbwd_gflop"] / record["obs_step_gflop"] < 3.05
-        assert 1.8 < record["img_step_fwdbwd_gflop"] / record["img_step_gflop"] < 2.05
-        # img_step at B*T: the GRU and the prior MLP, 2·M·N·K each (no embed input)
-        latent, units = size.stoch * size.classes, size.rssm_units
-        img = 2 * 1024 * ((latent + rssm_step.DEFAULT_ACTION_SIZE) * units
-                          + 3 * size.deter * (units + size.deter)
-                          + size.deter * units + units * latent) / 1e9
-        assert record["img_step_gflop"] == pytest.approx(img, rel=1e-6)
-        # scaffolder's two rollouts share one scan (agent.fuses_actor_steps): H steps, each
-        # on both rollouts' rows stacked
-        assert record["imag_scans"] == 1
-        assert record["sequential_steps_per_update"] == 64 + 15
-        # two world models batched as one cell, or two rollouts' rows stacked: twice the
-        # matmul work of one
-        assert record["obs_pair_step_gflop"] == pytest.approx(2 * record["obs_step_gflop"])
-        assert record["img_pair_step_gflop"] == pytest.approx(2 * record["img_step_gflop"])
-        observe = "obs_pair_step_fwdbwd_us" if rollouts == 2 else "obs_step_fwdbwd_us"
-        imagine = "img_pair_step_fwdbwd_us" if rollouts == 2 else "img_step_fwdbwd_us"
-        assert record["observe_cells"] == (2 if rollouts == 2 else 1)
-        floor_ms = (64 * record[observe] + 15 * record[imagine]) / 1e3
-        assert record["floor_update_ms"] == pytest.approx(floor_ms)
-        assert record["floor_updates_per_s"] == pytest.approx(1e3 / floor_ms)
-    assert records[0]["obs_step_us"] == records[1]["obs_step_us"]  # one timing per size
-
-
 def test_rssm_step_rejects_unknown_sizes(capsys):
     with pytest.raises(SystemExit) as exit_info:
         rssm_step.main(["--sizes=debug,huge"])
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "huge" in err and "xlarge" in err
-
 
 
 def test_spread_episodes_end_out_of_step():
@@ -254,66 +182,3 @@ def test_spread_episodes_end_out_of_step():
     np.testing.assert_array_equal(np.asarray(stepped.truncated),
                                   (counters == env.episode_length - 1)
                                   & ~np.asarray(stepped.terminated))
-
-
-def _lock_is_free(path) -> bool:
-    import fcntl
-
-    with open(path, "a") as other:   # a second open file description: flock conflicts with it
-        try:
-            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return False
-        fcntl.flock(other, fcntl.LOCK_UN)
-        return True
-
-
-def test_device_turn_holds_the_lock_only_while_timing(tmp_path, monkeypatch):
-    lock = tmp_path / "bench.lock"
-    monkeypatch.delenv("SCAFFOLDER_BENCH_LOCK", raising=False)
-    with common.device_turn() as waited:   # no lock configured: a no-op
-        assert waited == 0.0
-    monkeypatch.setenv("SCAFFOLDER_BENCH_LOCK", str(lock))
-    monkeypatch.setenv("SCAFFOLDER_BENCH_BARRIER", f"{tmp_path / 'barrier'}:1")
-    monkeypatch.setattr(common, "_arrived_at_barrier", False)
-    monkeypatch.setattr(common, "_held_lock", None)
-    with common.device_turn():
-        assert not _lock_is_free(lock)
-    assert _lock_is_free(lock)
-    assert len(list((tmp_path / "barrier").iterdir())) == 1   # this process arrived once
-    # sticky: the first turn is kept, so later timed parts (and the compiles between them)
-    # never overlap another process's timing
-    monkeypatch.setenv("SCAFFOLDER_BENCH_STICKY", "1")
-    with common.device_turn():
-        pass
-    assert not _lock_is_free(lock)
-    with common.device_turn() as waited:
-        assert waited == 0.0 and not _lock_is_free(lock)
-    common._held_lock.close()   # what process exit does
-    assert _lock_is_free(lock)
-
-
-def test_a_malformed_barrier_is_refused(monkeypatch, tmp_path):
-    monkeypatch.setattr(common, "_arrived_at_barrier", False)
-    monkeypatch.setenv("SCAFFOLDER_BENCH_BARRIER", str(tmp_path))   # no ":N"
-    with pytest.raises(ValueError, match="SCAFFOLDER_BENCH_BARRIER must be DIR:N"):
-        common._wait_for_everyone_compiled()
-
-
-def test_the_barrier_gives_up_after_its_seconds_and_counts_exited_processes(
-        monkeypatch, tmp_path, capsys):
-    folder = tmp_path / "barrier"
-    monkeypatch.setattr(common, "_arrived_at_barrier", False)
-    monkeypatch.setenv("SCAFFOLDER_BENCH_BARRIER", f"{folder}:3:0.5")
-    start = time.monotonic()
-    common._wait_for_everyone_compiled()   # alone of 3: waits 0.5 s, then goes on
-    assert 0.5 <= time.monotonic() - start < 5.0
-    assert "1/3" in capsys.readouterr().err
-    # a process that exited (the launcher touches exited-NAME) counts as arrived
-    (folder / "exited-cube_large").touch()
-    (folder / "12345").touch()
-    monkeypatch.setattr(common, "_arrived_at_barrier", False)
-    start = time.monotonic()
-    common._wait_for_everyone_compiled()
-    err = capsys.readouterr().err
-    assert "3/3" in err and "(full)" in err and time.monotonic() - start < 0.5

@@ -1,5 +1,5 @@
-"""benchmarks/update_profile.py: scope paths, kernel attribution with a known answer, and the
-script's record at the debug size."""
+"""benchmarks/update_profile.py: scope paths and kernel attribution with a known answer (the
+script's record at the debug size is checked in test_benchmarks_suite.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -96,31 +96,3 @@ def test_without_a_trace_the_record_keeps_the_update_time(monkeypatch):
     assert record["profile_error"] == "no CUPTI here" and "phases" not in record
     assert record["wall_ms"] == record["untraced_ms"] > 0
     assert "no trace: no CUPTI here" in update_profile.report(record)
-
-
-@pytest.fixture(scope="module")
-def record(tmp_path_factory):
-    out = tmp_path_factory.mktemp("profile")
-    records = update_profile.main(["--env=blind_nav", "--method=scaffolder", "--size=debug",
-                                   "--iters=2", "--top=5", f"--out={out}"])
-    assert len(records) == 1 and len(list(out.glob("*-cpu.jsonl"))) == 1
-    return records[0]
-
-
-def test_the_update_profile_names_its_phases(record):
-    phases = {(row["phase"], row["direction"]) for row in record["phases"]}
-    # every piece of a Scaffolder update ran, and the world models' backward pass with them
-    # (both actors train from one rollout scan by default: agent.fuses_actor_steps)
-    for expected in ["world_models/observe", "world_models/encode", "world_models/optimizer",
-                     "actors/imagine", "actors/actor_loss", "actors/optimizer", "critic",
-                     "full_critic", "commit"]:
-        assert any(path == expected or path.startswith(expected + "/")
-                   for path, _ in phases), (expected, sorted(phases))
-    assert ("world_models/observe", "backward") in phases
-    assert sum(row["share"] for row in record["phases"]) == pytest.approx(1.0)
-    assert record["kernels"] > 0 and len(record["top"]) == 5
-    assert 0 < record["busy_ms"] <= record["wall_ms"] * 1.01
-    assert record["hlo_instructions"] > 1000 and record["card"] == "cpu"
-    # raw events kept for an unknown trace format: a CPU trace's are host thunks
-    assert record["sample_events"] and all(e["plane"].startswith("/host:")
-                                           for e in record["sample_events"])
