@@ -384,7 +384,7 @@ def run_one(bench: Benchmark, out: pathlib.Path, timeout_s: float, cache_dir: pa
     # its own process group, so a timeout also stops the processes it started
     process = subprocess.Popen(bench.command(out), env=child_env(bench, cache_dir),
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                               start_new_session=True)
+                               process_group=0)
     reader = threading.Thread(target=_stream, args=(process.stdout, f"[{bench.name}] ", sink))
     reader.start()
     try:
