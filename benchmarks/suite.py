@@ -349,11 +349,15 @@ def _line_counts(out: pathlib.Path) -> dict[pathlib.Path, int]:
 
 
 def new_records(out: pathlib.Path, before: dict[pathlib.Path, int]) -> list[dict]:
-    """The records appended to ``out/*.jsonl`` since ``before`` (``_line_counts``)."""
+    """The records appended to ``out/*.jsonl`` since ``before`` (``_line_counts``); a line
+    that is not JSON (cut short when a benchmark was stopped mid-write) is passed over."""
     records = []
     for path in sorted(out.glob("*.jsonl")):
-        lines = path.read_text().splitlines()[before.get(path, 0):]
-        records.extend(json.loads(line) for line in lines if line.strip())
+        for line in path.read_text().splitlines()[before.get(path, 0):]:
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
     return records
 
 
@@ -391,7 +395,7 @@ def run_one(bench: Benchmark, out: pathlib.Path, timeout_s: float, cache_dir: pa
         code = process.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         os.killpg(process.pid, signal.SIGKILL)
-        code = process.wait()
+        process.wait()
         code = None
     reader.join()
     seconds, cpu_s = time.monotonic() - start, _children_cpu_s() - cpu_before

@@ -242,7 +242,8 @@ def test_agent_update_record(quick):
         ("blind_nav", "dreamerv3", "debug", 1)
     assert record["update_ms"] > 0 and record["act_ms"] > 0 and record["compile_s"] > 0
     assert record["updates_per_s"] == pytest.approx(1e3 / record["update_ms"])
-    assert record["batch"] == [4, 8]   # the debug size's B and T
+    # --size picks the model only: the batch stays the default B = 16, T = 64
+    assert record["batch"] == [16, 64]
 
 
 def test_env_and_renderer_records(quick):
