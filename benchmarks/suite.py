@@ -104,10 +104,8 @@ GRAPHS = (("XLA_FLAGS", "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"),)
 BENCHMARKS: tuple[Benchmark, ...] = (
     # ---- quick: the debug size on a CPU, every script that runs there ----------------------
     Benchmark("throughput_quick", "benchmarks.throughput",
-              ("--env=blind_nav", "--method=dreamerv3", "--configs=debug", "--chunks=1",
-               "--seeds=1,1"),
-              50, "fused chunk at debug size, twice: the second compile comes from the cache",
-              ("quick",)),
+              ("--env=blind_nav", "--method=dreamerv3", "--configs=debug", "--chunks=1"),
+              40, "fused chunk at debug size", ("quick",)),
     Benchmark("host_loop_quick", "benchmarks.host_loop",
               ("--env=blind_nav", "--configs=debug", "--method=dreamerv3", "--train_ratio=16",
                "--num_envs=2", "--seconds=1", "--warmup_iters=1"),
@@ -118,6 +116,7 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               ("--env=blind_nav", "--method=dreamerv3", "--configs=debug",
                "--parts=env_step,act", "--dump_hlo={out}/hlo"),
               10, "lowering and compile of the env step and act at debug size", ("quick",)),
+    # the programs throughput_quick compiled: with a persistent cache, they load from it
     Benchmark("compile_phase_quick", "benchmarks.compile_parts",
               ("--env=blind_nav", "--method=dreamerv3", "--configs=debug", "--parts=phase"),
               20, "a new run's whole compile phase at debug size", ("quick",)),
@@ -125,7 +124,7 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               ("--env=blind_nav", "--method=scaffolder,dreamerv3", "--configs=debug"),
               10, "analytic matmul FLOPs of one update at debug size", ("quick",)),
     Benchmark("update_profile_quick", "benchmarks.update_profile",
-              ("--env=blind_nav", "--method=scaffolder", "--size=debug", "--iters=2",
+              ("--env=blind_nav", "--method=scaffolder", "--size=debug", "--iters=1",
                "--top=5"),
               60, "profiler trace of the debug update, per named scope", ("quick",)),
     Benchmark("agent_update_quick", "benchmarks.agent_update",

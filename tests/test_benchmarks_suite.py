@@ -60,16 +60,13 @@ THROUGHPUT_FIELDS = {"date": str, "card": str, "env": str, "method": str, "size"
                      "compile_cache_hits": int}
 
 
-def test_throughput_records_and_the_cache_hits_of_a_second_identical_run(quick):
+def test_throughput_record(quick):
     _, output, records, _ = quick
-    # the same configuration twice in one process: the second is served by the persistent
-    # compilation cache the first filled
-    record, again = records["throughput"]
-    assert record["compile_cache_dir"] == again["compile_cache_dir"] == \
-        os.environ["JAX_COMPILATION_CACHE_DIR"]
-    for measured in (record, again):   # chunk, prefill, evaluation and initialiser at least
-        assert measured["compile_cache_requests"] >= 4
-    assert again["compile_cache_hits"] >= max(1, record["compile_cache_hits"])
+    (record,) = records["throughput"]
+    assert record["compile_cache_dir"] == os.environ["JAX_COMPILATION_CACHE_DIR"]
+    # chunk, prefill, evaluation and initialiser at least
+    assert 4 <= record["compile_cache_requests"]
+    assert 0 <= record["compile_cache_hits"] <= record["compile_cache_requests"]
     for name, kind in THROUGHPUT_FIELDS.items():
         assert isinstance(record[name], kind), (name, record[name])
     assert "peak_mem_gb" in record   # None on CPU, a float on GPUs
@@ -196,7 +193,9 @@ def test_compile_parts_records_each_part_and_the_whole_phase(quick):
     every_lowering_and_compile = sum(v for k, v in phase["seconds"].items() if k != "wall")
     assert phase["lower_s"] < phase["wall_s"] <= every_lowering_and_compile
     assert phase["compile_cache_requests"] >= 4
-    assert 0 <= phase["compile_cache_hits"] <= phase["compile_cache_requests"]
+    # throughput_quick compiled these very programs just before, into the same persistent
+    # cache: another process finds them there
+    assert 1 <= phase["compile_cache_hits"] <= phase["compile_cache_requests"]
 
 
 def test_update_flops_pieces_add_up_and_pi_plus_imagines_like_dreamerv3(quick):
