@@ -258,7 +258,7 @@ def test_rssm_step_scans_take_the_unroll(cells):
 
 def test_rssm_step_records_and_table_per_unroll(tmp_path, capsys, monkeypatch):
     """One timing per (size, unroll), one record per method; the timing itself is replaced
-    (tests/test_benchmarks_host.py runs the real one at the default unroll)."""
+    (tests/test_benchmarks_suite.py runs the real one at the default unroll)."""
     timed = []
 
     def fake_measure(config, action_size, embed_size, repeats, unroll=1):
