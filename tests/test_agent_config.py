@@ -152,8 +152,8 @@ def test_bad_observation_keys_are_named():
     with pytest.raises(ValueError, match="leaves no observation key"):
         Agent(_debug("dreamerv3"), ObsSpec(target={}, privileged={"flag": vector(2, "privileged")}),
               ActionSpec(2))
-    with pytest.raises(ValueError, match="unknown precision"):
-        Agent(_debug("dreamerv3", precision="float16"), SPEC, ActionSpec(2))
+    with pytest.raises(ValueError, match="precision must be 'bfloat16' or 'float32'"):
+        _debug("dreamerv3", precision="float16")   # the config refuses it on construction
 
 
 def test_logging_and_sim_state_keys_never_reach_the_networks():
