@@ -29,6 +29,8 @@ _TASKS: dict[str, tuple[str, str]] = {
     "blind_pick": ("envs_mjx.tasks.blind_pick", "BlindPick"),
     "wrist_pick_place": ("envs_mjx.tasks.pick_place", "WristPickPlace"),
     "occluded_pick_place": ("envs_mjx.tasks.pick_place", "OccludedPickPlace"),
+    "visual_cube": ("envs_mjx.tasks.visual_hand", "VisualCube"),
+    "visual_pen": ("envs_mjx.tasks.visual_hand", "VisualPen"),
 }
 
 

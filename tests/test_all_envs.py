@@ -22,7 +22,7 @@ NUM_ENVS, NUM_STEPS = 8, 200
 # name -> (num_envs, num_steps, task overrides) for MuJoCo tasks; see the module docstring.
 _HAND = (2, 40, {"reset_bank_size": 16})
 PHYSICS_PROFILE = {
-    "blind_cube": _HAND, "blind_pen": _HAND,
+    "blind_cube": _HAND, "blind_pen": _HAND, "visual_cube": _HAND, "visual_pen": _HAND,
     "blind_pick": (2, 40, {}), "wrist_pick_place": (2, 40, {}), "occluded_pick_place": (2, 40, {}),
     "blind_locomotion": (2, 40, {}),
 }

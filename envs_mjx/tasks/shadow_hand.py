@@ -35,7 +35,7 @@ import hashlib
 import io
 import os
 import pathlib
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -225,14 +225,20 @@ def look_at_quat(position, target) -> np.ndarray:
 
 
 def build_spec(scene_file: str, touch_regions: int, config: HandConfig,
-               camera: tuple[tuple[float, ...], tuple[float, ...]]) -> mujoco.MjSpec:
-    """The edited MJX scene. ``touch_regions`` 0 gives the sensor-free model used to settle."""
+               camera: tuple[tuple[float, ...], tuple[float, ...]],
+               edit: Callable[[mujoco.MjSpec], None] | None = None) -> mujoco.MjSpec:
+    """The edited MJX scene. ``touch_regions`` 0 gives the sensor-free model used to settle.
+    ``edit`` (optional) changes the spec further after the shared edits, before the camera and
+    solver options are set: the visual tasks add their colouring there. It must add no
+    collision or mass, so the physics (and the reset bank) stay those of the unedited scene."""
     spec = mujoco.MjSpec.from_file(str(assets.path(scene_file)))
     _drop_visual_assets(spec)
     _box_forearm(spec)
     _explicit_pairs(spec)
     _mocap_target(spec)
     _touch_sensors(spec, touch_regions)
+    if edit is not None:
+        edit(spec)
     position, target = camera
     spec.worldbody.add_camera(name=CAMERA, pos=position, quat=look_at_quat(position, target),
                               fovy=90.0)
@@ -483,12 +489,16 @@ class ShadowHandTask(Env):
 
     scene_file: str
     camera: tuple[tuple[float, float, float], tuple[float, float, float]]
+    # The reset bank's cache tag; None = the class name. Tasks with the same physics (a visual
+    # task and its blind twin) share one bank.
+    reset_bank_tag: str | None = None
 
     def __init__(self, config: HandConfig):
         _check_config(config)
         self.config = config
         self.episode_length = config.episode_length
-        spec = build_spec(self.scene_file, config.touch_regions, config, self.camera)
+        spec = build_spec(self.scene_file, config.touch_regions, config, self.camera,
+                          edit=self.edit_spec)
         self.mj_model = spec.compile()
         self.mjx_model = mjx.put_model(self.mj_model)
         # Substeps run without sensors; touch is evaluated once on the final data (module doc).
@@ -508,15 +518,26 @@ class ShadowHandTask(Env):
         self._cameras = {}
 
     def _build_bank(self, config: HandConfig) -> None:
+        # Settled without edit_spec: its additions change no physics, and so a task and its
+        # blind twin build (and cache) the same bank.
         settle_spec = build_spec(self.scene_file, 0, config, self.camera)
         bank = cached_reset_bank(settle_spec.compile(), settle_spec.to_xml(),
                                  self.start_rotation, config.reset_bank_size,
-                                 config.reset_bank_seed, tag=type(self).__name__.lower())
+                                 config.reset_bank_seed,
+                                 tag=self.reset_bank_tag or type(self).__name__.lower())
         self.bank_qpos = jnp.asarray(bank.qpos, jnp.float32)
         self.bank_qvel = jnp.asarray(bank.qvel, jnp.float32)
         self.bank_touch = jnp.asarray(bank_touch(self.mj_model, bank))
 
     # ---- task hooks ----
+
+    def edit_spec(self, spec: mujoco.MjSpec) -> None:
+        """Further edits of the task's scene (see :func:`build_spec`); none by default."""
+
+    def observe(self, data: mjx.Data, touch: jax.Array, initial_object: jax.Array,
+                goal: jax.Array) -> dict:
+        """The observation at ``data`` (valid kinematics); the blind tasks' by default."""
+        return observe(self.layout, data.qpos, data.qvel, touch, initial_object, goal)
 
     @staticmethod
     def start_rotation(rng: np.random.Generator, quat0: np.ndarray) -> np.ndarray:
@@ -549,7 +570,7 @@ class ShadowHandTask(Env):
     def start_from(self, data: mjx.Data, touch: jax.Array, goal: jax.Array) -> EnvState:
         """The first state of an episode at ``data`` with this touch reading and goal."""
         initial_object = object_state(self.layout, data.qpos, data.qvel)
-        obs = observe(self.layout, data.qpos, data.qvel, touch, initial_object, goal)
+        obs = self.observe(data, touch, initial_object, goal)
         distance = self.rotation_distance(data.qpos[self.layout.object_qpos + 3:][:4], goal[3:])
         _, _, metrics = reward_and_done(distance, data.qpos[self.layout.object_qpos + 2])
         info = {"goal": goal, "initial_object": initial_object,
@@ -572,13 +593,15 @@ class ShadowHandTask(Env):
         data, touch = self.simulate(state.physics, action)
         qpos, qvel = data.qpos, data.qvel
         goal = state.info["goal"]
-        obs = observe(self.layout, qpos, qvel, touch, state.info["initial_object"], goal)
+        obs = self.observe(data, touch, state.info["initial_object"], goal)
         distance = self.rotation_distance(qpos[self.layout.object_qpos + 3:][:4], goal[3:])
         reward, dropped, metrics = reward_and_done(distance, qpos[self.layout.object_qpos + 2])
         # An exploding world is reported as non-finite, so the episode wrapper zeroes it,
         # truncates, counts it and the delayed auto-reset restarts its physics from the bank.
         unstable = is_unstable(qpos, qvel)
-        obs = jax.tree.map(lambda x: jnp.where(unstable, jnp.nan, x), obs)
+        # (images stay as they are: the wrapper's finiteness check reads float keys only)
+        obs = jax.tree.map(lambda x: jnp.where(unstable, jnp.nan, x)
+                           if jnp.issubdtype(x.dtype, jnp.floating) else x, obs)
         metrics = {**metrics, "physics_unstable": unstable}
         info = {"sim_state": sim_state(self.layout, qpos, qvel, goal)}
         return next_state(state, data, obs, reward, dropped & ~unstable, info, metrics)
