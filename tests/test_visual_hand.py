@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from envs_mjx import registry
+from envs_mjx import registry, render
 from envs_mjx.core import wrap_for_training
 from envs_mjx.tasks import shadow_hand, visual_hand
 from envs_mjx.tasks.blind_cube import BlindCube, z_rotation
@@ -184,17 +184,32 @@ def test_moving_the_object_changes_only_the_camera_and_the_object_pose(cube):
 
 
 def test_colouring_tells_a_quarter_turn_about_z(cube):
-    """The uncoloured cube looks the same after a 90° turn about z; the coloured one does not:
-    its top face's marker moves (and the sides seen in perspective change colour)."""
+    """The blind task's plain cube looks the same after a 90° turn about z; the coloured one
+    does not: its top face's white marker moves (and the sides seen in perspective change
+    colour)."""
     qpos, goal = bank_start(cube, (0, 0))
     p = cube.layout.object_qpos
     qpos[:, p + 3:p + 7] = [[1.0, 0, 0, 0], z_rotation(np.pi / 2)]
     images = np.asarray(start(cube, qpos, goal).obs["target"][IMAGE_KEY])
     differ = np.any(images[0] != images[1], axis=-1)
     assert differ.sum() > 15, differ.sum()
-    # the marker plates alone (white) move: count white-ish pixels per half of the cube mask
     white = np.all(images > 200, axis=-1)
-    assert not np.array_equal(white[0], white[1])
+    assert white[0].sum() > 3 and not np.array_equal(white[0], white[1])
+
+    blind = BlindCube(BlindCube.Config(reset_bank_size=BANK))
+    plain = render.Camera(blind.mj_model, cube.camera_hand.config)
+
+    def plain_image(qpos, mocap_pos, mocap_quat):
+        data = mjx.make_data(blind.mjx_model).replace(qpos=qpos, mocap_pos=mocap_pos,
+                                                      mocap_quat=mocap_quat)
+        data = mjx.camlight(blind.mjx_model, mjx.kinematics(blind.mjx_model, data))
+        return plain(blind.mjx_model, data)
+
+    physics = start(cube, qpos, goal).physics
+    plain_images = np.asarray(jax.jit(jax.vmap(plain_image))(
+        physics.qpos, physics.mocap_pos, physics.mocap_quat))
+    # the same box after a quarter turn: equal up to float rounding on a pixel or two at edges
+    assert np.any(plain_images[0] != plain_images[1], axis=-1).sum() <= 2
 
 
 def test_pen_ends_have_different_colours(pen):
@@ -228,3 +243,11 @@ def test_step_renders_every_world(wrapped, first, cube):
     assert np.any(images[0] != images[1])
     assert state.obs["target"]["observation"].shape == (2, 48)
     assert not np.any(np.asarray(state.info["unstable"]))
+    # a blown-up world is still caught through the float keys, and its image is zeroed
+    qvel = np.array(state.physics.qvel)
+    qvel[1, :] = 1e6
+    blown = step(state.replace(physics=state.physics.replace(qvel=jnp.asarray(qvel))),
+                 jnp.zeros((2, 20)))
+    np.testing.assert_array_equal(blown.info["unstable"], [False, True])
+    np.testing.assert_array_equal(np.asarray(blown.obs["target"][IMAGE_KEY][1]), 0)
+    assert np.any(np.asarray(blown.obs["target"][IMAGE_KEY][0]))

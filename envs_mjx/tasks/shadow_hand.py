@@ -1,4 +1,5 @@
-"""The Shadow Hand in MJX, shared by ``blind_cube`` and ``blind_pen`` (docs/tasks.md §5.4-§5.6).
+"""The Shadow Hand in MJX, shared by ``blind_cube`` and ``blind_pen`` (docs/tasks.md §5.4-§5.6)
+and by ``visual_cube`` and ``visual_pen`` (§5.11-§5.13, :mod:`envs_mjx.tasks.visual_hand`).
 
 The model is Gymnasium-Robotics' touch-sensor hand scene, read from the pinned wheel
 (:mod:`envs_mjx.assets`) and edited in code with ``mujoco.MjSpec`` for MJX's JAX backend:
@@ -484,7 +485,8 @@ class ShadowHandTask(Env):
     Subclasses set ``scene_file``, ``camera`` (position, look-at) and implement
     ``start_rotation`` (numpy, for the reset bank), ``sample_goal_quat`` and
     ``rotation_distance``. The physics state is an ``mjx.Data``; ``info`` carries the goal (7),
-    the episode's initial object state (13) and ``sim_state``.
+    the episode's initial object state (13) and ``sim_state``. Two more hooks serve the visual
+    tasks: ``edit_spec`` (further scene edits that leave the physics alone) and ``observe``.
     """
 
     scene_file: str
@@ -536,7 +538,8 @@ class ShadowHandTask(Env):
 
     def observe(self, data: mjx.Data, touch: jax.Array, initial_object: jax.Array,
                 goal: jax.Array) -> dict:
-        """The observation at ``data`` (valid kinematics); the blind tasks' by default."""
+        """The observation at ``data``; the blind tasks' streams by default. ``data`` carries
+        the kinematics of its state (the visual tasks render from them)."""
         return observe(self.layout, data.qpos, data.qvel, touch, initial_object, goal)
 
     @staticmethod
