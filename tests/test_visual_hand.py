@@ -190,11 +190,17 @@ def test_colouring_tells_a_quarter_turn_about_z(cube):
     qpos, goal = bank_start(cube, (0, 0))
     p = cube.layout.object_qpos
     qpos[:, p + 3:p + 7] = [[1.0, 0, 0, 0], z_rotation(np.pi / 2)]
-    images = np.asarray(start(cube, qpos, goal).obs["target"][IMAGE_KEY])
+    state = start(cube, qpos, goal)
+    images = np.asarray(state.obs["target"][IMAGE_KEY])
     differ = np.any(images[0] != images[1], axis=-1)
     assert differ.sum() > 15, differ.sum()
-    white = np.all(images > 200, axis=-1)
-    assert white[0].sum() > 3 and not np.array_equal(white[0], white[1])
+    # the top marker goes from the face's +x+y corner to its -x+y corner: 2 cm to the image's
+    # left (about 6 pixels at the cube's depth)
+    marker = np.all(images > 200, axis=-1) & body_masks(cube, state, "object")
+    columns = [np.nonzero(marker[world])[1] for world in range(2)]
+    assert min(len(c) for c in columns) > 3
+    shift = columns[0].mean() - columns[1].mean()
+    assert 3 < shift < 10, shift
 
     blind = BlindCube(BlindCube.Config(reset_bank_size=BANK))
     plain = render.Camera(blind.mj_model, cube.camera_hand.config)
