@@ -17,7 +17,7 @@ from mujoco import mjx
 
 from envs_mjx import registry, render
 from envs_mjx.core import wrap_for_training
-from envs_mjx.tasks import shadow_hand, visual_hand
+from envs_mjx.tasks import shadow_hand
 from envs_mjx.tasks.blind_cube import BlindCube, z_rotation
 from envs_mjx.tasks.blind_pen import BlindPen
 from envs_mjx.tasks.visual_hand import IMAGE_KEY, VisualCube, VisualPen

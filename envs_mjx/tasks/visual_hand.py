@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
@@ -140,6 +138,7 @@ class _VisualHand:
             touch=vector(config.touch_regions, "privileged"))
         self.camera_hand = render.Camera(self.mj_model, render.CameraConfig(
             name=shadow_hand.CAMERA, height=size, width=size))
+        self.cameras = {IMAGE_KEY: self.camera_hand}  # by key, as the arm tasks hold theirs
 
     def edit_spec(self, spec: mujoco.MjSpec) -> None:
         self.mark_object(spec)
