@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import run as cli
-from scaffolder_jax import loop
+from scaffolder_jax import loop, training
 from scaffolder_jax.checkpoint import Checkpointer
 
 NUM_CHUNKS = 4
@@ -241,7 +241,7 @@ def test_evaluation_runs_both_policies_in_one_rollout(setup, monkeypatch):
         ids = jnp.arange(setup_.eval_env.batch_shape[0], dtype=jnp.float32)
         return {"score": ids, "return": ids + 100, "length": ids}, ("frames", "visible")
 
-    monkeypatch.setattr(loop, "_eval_rollout", rollout)
+    monkeypatch.setattr(training, "_eval_rollout", rollout)
     results, _ = loop._evaluate_one(setup, None, jax.random.key(0), 0)
     episodes = setup.run.eval_episodes
     np.testing.assert_array_equal(seen["policy"], [False] * episodes + [True] * episodes)
@@ -257,7 +257,7 @@ def test_evaluation_returns_frames_only_when_recording(setup, monkeypatch):
     render, so recording is switched on by hand: the rollout only records states.)"""
 
     def frames_of(record):
-        monkeypatch.setattr(loop, "should_record", lambda _: record)
+        monkeypatch.setattr(training, "should_record", lambda _: record)
         agent_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
                                    loop.abstract_run_state(setup).agent)  # one seed
         _, frames = jax.eval_shape(functools.partial(loop._evaluate_one, setup), agent_state,

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from scaffolder_jax import loop
+from scaffolder_jax import loop, training
 from scaffolder_jax.checkpoint import Checkpointer
 from scaffolder_jax.logger import Logger, read_jsonl
 from tests.fake_agent import FakeAgent, FakeAgentConfig, TinyEnv
@@ -167,7 +167,7 @@ def test_a_new_run_evaluates_and_prefills_while_the_chunk_compiles(tmp_path, mon
                 evaluated.set()
             super().print(message)
 
-    monkeypatch.setattr(loop, "run_lowerings", held_lowerings)
+    monkeypatch.setattr(training, "run_lowerings", held_lowerings)
     setup = make_setup(steps=budget(1))
     logger = Watching(tmp_path, setup.run.seeds, tensorboard=False)
     state = loop.train(setup, tmp_path, logger)
