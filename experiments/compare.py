@@ -97,12 +97,12 @@ def read_run(logdir: pathlib.Path) -> Run | None:
 
 
 def method_order(name: str) -> tuple[int, str]:
-    methods = agent_config_lib.METHODS
+    methods = agent_config_lib.ALL_METHODS
     return (methods.index(name) if name in methods else len(methods), name)
 
 
 def read_runs(runs_dir: pathlib.Path) -> list[Run]:
-    """Every run under ``runs_dir`` that has scores, in ``config.METHODS`` order."""
+    """Every run under ``runs_dir`` that has scores, in ``config.ALL_METHODS`` order."""
     if not runs_dir.is_dir():
         return []
     folders = sorted((p for p in runs_dir.iterdir() if p.is_dir()),
@@ -305,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
                      epilog="Other flags are passed to every experiments.run call.")
     parser.add_argument("--env", required=True, help=f"task ({', '.join(valid_envs())})")
     parser.add_argument("--methods", default="",
-                        help=f"comma-separated methods ({', '.join(agent_config_lib.METHODS)})")
+                        help="comma-separated methods "
+                             f"({', '.join(agent_config_lib.ALL_METHODS)})")
     parser.add_argument("--seeds", help="seeds per method: a count (4) or a list (0,3,7)")
     parser.add_argument("--steps", help="env-step budget of each run (default: the task's)")
     parser.add_argument("--out", type=pathlib.Path,
@@ -317,10 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_methods(text: str) -> list[str]:
     names = list(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
-    unknown = [m for m in names if m not in agent_config_lib.METHODS]
+    unknown = [m for m in names if m not in agent_config_lib.ALL_METHODS]
     if unknown:
         raise UsageError(f"--methods: unknown method(s) {', '.join(unknown)}; valid methods: "
-                         f"{', '.join(agent_config_lib.METHODS)}")
+                         f"{', '.join(agent_config_lib.ALL_METHODS)}")
     return names
 
 
@@ -332,7 +333,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     if not args.plot_only:
         if not args.methods:
             raise UsageError("--methods: name at least one method; valid methods: "
-                             f"{', '.join(agent_config_lib.METHODS)}")
+                             f"{', '.join(agent_config_lib.ALL_METHODS)}")
         if args.seeds is None:
             raise UsageError("--seeds: required unless --plot_only, e.g. --seeds=4")
     for item in passthrough:

@@ -59,6 +59,12 @@ BLOCKS: dict[str, dict[str, Any]] = {
     # of this block on a GPU is not measured yet.
     "wide": {"run.num_envs": 256},
 }
+# What a block sets for the model-free methods (AAC, RMA+) in place of its agent.* keys (their
+# run.* keys apply as they are, then these).
+MODEL_FREE_BLOCKS: dict[str, dict[str, Any]] = {
+    "debug": {"run.num_envs": 8, "run.chunk_steps": 256, "agent.rollout_length": 16,
+              "agent.epochs": 2, "agent.minibatches": 4},
+}
 # Fields that may change between the original command and a resume of it.
 RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.save_every_steps", "run.eval_every",
                      "run.video", "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
@@ -196,12 +202,19 @@ def apply_dotted(tree, dotted: str, value):
 # --------------------------------------------------------------------------------------------
 
 
-def _task_run_config(env: str) -> RunConfig:
+def _task_run_config(env: str, model_free: bool = False) -> RunConfig:
+    """The task's run settings; a model-free method runs the paper's 100M env steps over 128
+    envs instead (evaluated every 1% of that budget; train_ratio and replay_size are unused)."""
     settings = agent_config_lib.TASK_SETTINGS[env]
-    return RunConfig(steps=settings.budget, num_envs=settings.num_envs,
-                     train_ratio=float(settings.train_ratio), replay_size=settings.replay_size,
-                     expl_until=settings.expl_until, eval_every=settings.eval_every,
-                     eval_episodes=settings.eval_episodes)
+    config = RunConfig(steps=settings.budget, num_envs=settings.num_envs,
+                       train_ratio=float(settings.train_ratio), replay_size=settings.replay_size,
+                       expl_until=settings.expl_until, eval_every=settings.eval_every,
+                       eval_episodes=settings.eval_episodes)
+    if not model_free:
+        return config
+    budget = agent_config_lib.MODEL_FREE_BUDGET
+    return dataclasses.replace(config, steps=budget, num_envs=agent_config_lib.MODEL_FREE_ENVS,
+                               expl_until=0, eval_every=max(settings.eval_every, budget // 100))
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:
@@ -226,21 +239,26 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
     overrides: list[tuple[str, Any]] = []
     top = {"size": None, "method": "scaffolder"}
     for name in args.configs:
-        for key, value in BLOCKS[name].items():
-            if key in top:
-                top[key] = value
-            else:
-                overrides.append((key, value))
-    overrides += dotted
+        top.update({key: value for key, value in BLOCKS[name].items() if key in top})
     method = args.method or top["method"]
-    size = args.size or top["size"] or agent_config_lib.TASK_SETTINGS[args.env].size
+    model_free = method in agent_config_lib.MODEL_FREE_METHODS
+    for name in args.configs:
+        # A model-free method has no Dreamer agent settings: its block says its own.
+        overrides += [(key, value) for key, value in BLOCKS[name].items()
+                      if key not in top and not (model_free and key.startswith("agent."))]
+        if model_free:
+            overrides += list(MODEL_FREE_BLOCKS.get(name, {}).items())
+    overrides += dotted
+    size = args.size or top["size"] or (agent_config_lib.MODEL_FREE_SIZE if model_free else
+                                         agent_config_lib.TASK_SETTINGS[args.env].size)
     try:
-        agent = agent_config_lib.make_agent_config(method, size, task=args.env)
+        agent = (agent_config_lib.make_ppo_config(method, size) if model_free else
+                 agent_config_lib.make_agent_config(method, size, task=args.env))
     except ValueError as error:
         raise UsageError(str(error)) from None
     logdir = args.logdir or f"logs/{args.env}/{method}-{size}"
     tree = Experiment(env=args.env, method=method, size=size, logdir=logdir,
-                      run=_task_run_config(args.env), agent=agent,
+                      run=_task_run_config(args.env, model_free), agent=agent,
                       task=registry.default_config(args.env))
     for key, value in overrides:
         if key.split(".")[0] not in ("run", "agent", "task"):
@@ -255,6 +273,8 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
             tree = apply_dotted(tree, key, value)
     if not any(key == "agent.budget" for key, _ in overrides):
         tree = apply_dotted(tree, "agent.budget", tree.run.steps)
+    if model_free:
+        return tree
     try:
         agent_config_lib.validate_method(tree.agent.method)
         agent_config_lib.validate_td_probe(tree.agent)
@@ -342,7 +362,7 @@ def run_settings_help() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    envs, methods = registry.list_envs(), list(agent_config_lib.METHODS)
+    envs, methods = registry.list_envs(), list(agent_config_lib.ALL_METHODS)
     sizes, blocks = list(agent_config_lib.SIZES), list(BLOCKS)
     epilog = (f"envs: {', '.join(envs)}\nmethods: {', '.join(methods)}\n"
               f"sizes: {', '.join(sizes)}\nconfig blocks: {', '.join(blocks)}\n"
@@ -401,7 +421,7 @@ def build(experiment: Experiment):
     setting that the task or the schedule refuses, and missing asset files, are UsageErrors."""
     import envs_mjx
     from envs_mjx.assets import AssetError
-    from scaffolder_jax import loop
+    from scaffolder_jax import loop, ppo_loop
     from scaffolder_jax.agent import Agent
 
     settings = {f.name: getattr(experiment.task, f.name)
@@ -414,8 +434,10 @@ def build(experiment: Experiment):
         raise UsageError(f"a --task.<field> setting of {experiment.env}: {error} (its "
                          f"settings: {', '.join(f'{k}={v}' for k, v in settings.items())})"
                          ) from None
-    agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
     try:
+        if experiment.method in agent_config_lib.MODEL_FREE_METHODS:
+            return ppo_loop.make_ppo_setup(task, experiment.agent, experiment.run)
+        agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
         return loop.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
                                experiment.agent.batch_length)
     except ValueError as error:  # the schedule's check of the run settings (e.g. the budget)

@@ -542,6 +542,8 @@ def _replace_dotted(node, path: list[str], value, dotted: str):
 # --------------------------------------------------------------------------------------------
 
 MODEL_FREE_METHODS = ("aac", "rma_plus")
+# Every method the run command trains: the DreamerV3 presets, then the model-free baselines.
+ALL_METHODS = METHODS + MODEL_FREE_METHODS
 MODEL_FREE_SIZE = "xsmall"      # the image encoder's size; the MLPs are 3 x 256 at every size
 MODEL_FREE_BUDGET = 100_000_000  # env steps, as in the paper
 MODEL_FREE_ENVS = 128

@@ -220,7 +220,9 @@ def _all_finite(tree) -> jax.Array:
 
 def _apply_if_finite(params, opt, new_params, new_opt, finite):
     """The new parameters and optimiser state, or the old ones where anything is non-finite."""
-    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
+    def keep(new, old):
+        return jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+
     return keep(new_params, params), keep(new_opt, opt)
 
 
