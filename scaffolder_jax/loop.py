@@ -60,11 +60,11 @@ from scaffolder_jax import distributed
 from scaffolder_jax import replay as replay_lib
 # The shared loop, re-exported: callers and tests address it through this module.
 from scaffolder_jax.training import (  # noqa: F401
-    COUNTERS, POLICIES, RENDER_BATCH, STOP_SIGNALS, Compiled, Programs, RunConfig, RunStopped,
-    Setup, StopRequest, _eval_blocks, _eval_rollout, _evaluate_one, _jitted_init, _over_seeds,
-    _replicated, _shapes, _state_jit, _trace_once, _train_chunk, abstract_run_state,
-    check_memory, check_nonfinite, checkpoint_due, chunk_records, compile_run,
-    count_collection, count_update, device_memory_limit, episode_stats, eval_keys,
+    COUNTERS, POLICIES, RENDER_BATCH, STOP_SIGNALS, ChunkCounts, Compiled, Programs, RunConfig,
+    RunStopped, Setup, StopRequest, _eval_blocks, _eval_rollout, _evaluate_one, _jitted_init,
+    _over_seeds, _replicated, _shapes, _state_jit, _trace_once, _train_chunk,
+    abstract_run_state, check_memory, check_nonfinite, checkpoint_due, chunk_records,
+    compile_run, count_collection, count_update, device_memory_limit, episode_stats, eval_keys,
     eval_policies, evaluation_line, full_chunk, handle_stop_signals, host_counters,
     init_run_state, iterations_until, make_evaluate, make_prefill, make_render,
     make_train_chunk, memory_plan, process_logdir, render_frames, run_evaluation,
@@ -78,7 +78,7 @@ from scaffolder_jax.training import (  # noqa: F401
 
 
 @dataclasses.dataclass(frozen=True)
-class Schedule:
+class Schedule(ChunkCounts):
     num_envs: int
     batch_size: int
     batch_length: int
@@ -87,14 +87,6 @@ class Schedule:
     iters_per_chunk: int
     prefill_steps: int       # batched env steps of random prefill
     capacity: int            # replay steps per env
-
-    @property
-    def chunk_env_steps(self) -> int:
-        return self.iters_per_chunk * self.steps_per_iter * self.num_envs
-
-    @property
-    def chunk_updates(self) -> int:
-        return self.iters_per_chunk * self.updates_per_iter
 
     @property
     def train_ratio(self) -> fractions.Fraction:

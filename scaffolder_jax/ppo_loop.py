@@ -32,8 +32,8 @@ from flax import struct
 from envs_mjx import core
 from scaffolder_jax import distributed
 from scaffolder_jax import ppo
-from scaffolder_jax.training import (Programs, RunConfig, Setup, count_collection, count_update,
-                                     episode_stats, run_iterations, zero_counters)
+from scaffolder_jax.training import (ChunkCounts, Programs, RunConfig, Setup, count_collection,
+                                     count_update, episode_stats, run_iterations, zero_counters)
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient
@@ -43,21 +43,13 @@ ADAPT_METRICS = ("adapt/loss",)
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOSchedule:
+class PPOSchedule(ChunkCounts):
     num_envs: int
     steps_per_iter: int      # rollout length: batched env steps per iteration
     updates_per_iter: int    # epochs x minibatches
     iters_per_chunk: int
     minibatch_size: int
     prefill_steps: int = 0
-
-    @property
-    def chunk_env_steps(self) -> int:
-        return self.iters_per_chunk * self.steps_per_iter * self.num_envs
-
-    @property
-    def chunk_updates(self) -> int:
-        return self.iters_per_chunk * self.updates_per_iter
 
 
 def make_ppo_schedule(run: RunConfig, config) -> PPOSchedule:

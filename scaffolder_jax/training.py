@@ -129,6 +129,19 @@ class Programs:
     shard_envs: Callable | None = None
 
 
+class ChunkCounts:
+    """What one chunk holds, for a schedule with ``num_envs``, ``steps_per_iter`` (batched env
+    steps per iteration), ``updates_per_iter`` and ``iters_per_chunk``."""
+
+    @property
+    def chunk_env_steps(self) -> int:
+        return self.iters_per_chunk * self.steps_per_iter * self.num_envs
+
+    @property
+    def chunk_updates(self) -> int:
+        return self.iters_per_chunk * self.updates_per_iter
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Setup:
     """Everything static about a run: the wrapped envs, the agent, the configs, the schedule
