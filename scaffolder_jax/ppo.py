@@ -191,16 +191,17 @@ class Extrinsics(nn.Module):
 
 def time_windows(x, kernel: int, stride: int):
     """(B, T, C) -> (B, ceil(T / stride), kernel·C): the zero-padded ("SAME") windows a 1-D
-    convolution reads, so that a Dense over them is that convolution. A gather and a matmul
-    stay fast when the seeds are vmapped, where a convolution with per-seed kernels becomes a
-    grouped convolution that is slow on CPU."""
+    convolution reads, so that a Dense over them is that convolution. Strided slices and a
+    matmul stay fast when the seeds are vmapped, where a convolution with per-seed kernels
+    becomes a grouped convolution, and a gather's gradient a scatter, both slow on CPU (RMA+'s
+    student ran 100x slower with two seeds than with one)."""
     steps = x.shape[1]
     out = -(-steps // stride)
     pad_total = max((out - 1) * stride + kernel - steps, 0)
     padded = jnp.pad(x, ((0, 0), (pad_total // 2, pad_total - pad_total // 2), (0, 0)))
-    index = jnp.arange(out)[:, None] * stride + jnp.arange(kernel)[None, :]
-    windows = padded[:, index]                                   # (B, out, kernel, C)
-    return windows.reshape(windows.shape[:2] + (-1,))
+    span = (out - 1) * stride + 1
+    windows = jnp.stack([padded[:, j:j + span:stride] for j in range(kernel)], axis=2)
+    return windows.reshape(windows.shape[:2] + (-1,))                 # (B, out, kernel·C)
 
 
 class Adaptation(nn.Module):

@@ -33,7 +33,8 @@ from envs_mjx import core
 from scaffolder_jax import distributed
 from scaffolder_jax import ppo
 from scaffolder_jax.training import (ChunkCounts, Programs, RunConfig, Setup, count_collection,
-                                     count_update, episode_stats, run_iterations, zero_counters)
+                                     count_update, episode_stats, max_over_seeds, run_iterations,
+                                     zero_counters)
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient
@@ -344,9 +345,10 @@ def _iteration(setup: Setup, state: PPOState, _):
     agent = setup.agent
     if not agent.rma:
         return _ppo_iteration(setup, state)
-    # The stage only moves forward, once the teacher's share of the budget is spent.
+    # The stage only moves forward, once the teacher's share of the budget is spent. The
+    # seeds step together, so they share it: one branch runs for all of them.
     reached = state.counters["env_steps"] >= agent.config.teacher_steps
-    stage = jnp.maximum(state.agent.stage, reached.astype(jnp.int32))
+    stage = max_over_seeds(jnp.maximum(state.agent.stage, reached.astype(jnp.int32)))
     state = state.replace(agent=state.agent.replace(stage=stage))
     return jax.lax.cond(stage == 0, functools.partial(_ppo_iteration, setup),
                         functools.partial(_student_iteration, setup), state)

@@ -168,7 +168,7 @@ def _over_seeds(fn, in_axes=0):
     first step: the chunk's compile starts when its lowering ends, and with a warm compilation
     cache the lowerings are the whole compile phase. Decided from the argument shapes at trace
     time, so one function serves any seed count."""
-    vmapped = jax.vmap(fn, in_axes=in_axes)
+    vmapped = jax.vmap(fn, in_axes=in_axes, axis_name=SEED_AXIS)
 
     def over_seeds(*args):
         axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
@@ -181,6 +181,20 @@ def _over_seeds(fn, in_axes=0):
         return jax.tree.map(lambda x: x[None], fn(*one))
 
     return over_seeds
+
+
+SEED_AXIS = "seeds"   # the name of the vmapped seed axis inside the per-seed programs
+
+
+def max_over_seeds(x: jax.Array) -> jax.Array:
+    """The maximum of ``x`` over the seeds, inside a per-seed program (``x`` itself where one
+    seed runs unbatched). A branch chosen on it is one branch for every seed, so under vmap a
+    ``lax.cond`` on it stays a conditional; on a per-seed predicate vmap turns it into a
+    select that runs both branches. Meant for values the seeds share (they step together)."""
+    try:
+        return jax.lax.pmax(x, SEED_AXIS)
+    except NameError:  # no seed axis: one seed, unbatched
+        return x
 
 
 def seed_keys(seeds) -> jax.Array:
