@@ -245,3 +245,11 @@ def test_a_resume_in_stage_2_restores_the_stage(rma_run):
     assert resumed and all(r["adapt/loss"] > 0 and r["ppo/value_loss"] == 0 for r in resumed)
     counters = training.host_counters(state)
     assert int(counters["explore_steps"][0]) == TEACHER_UNTIL
+
+
+def test_the_comparison_accepts_the_model_free_methods_after_the_presets():
+    from experiments import compare
+
+    assert compare.parse_methods("rma_plus,aac,dreamerv3") == ["rma_plus", "aac", "dreamerv3"]
+    order = sorted(["rma_plus", "scaffolder", "aac", "dreamerv3"], key=compare.method_order)
+    assert order == ["scaffolder", "dreamerv3", "aac", "rma_plus"]
