@@ -253,3 +253,24 @@ def test_the_comparison_accepts_the_model_free_methods_after_the_presets():
     assert compare.parse_methods("rma_plus,aac,dreamerv3") == ["rma_plus", "aac", "dreamerv3"]
     order = sorted(["rma_plus", "scaffolder", "aac", "dreamerv3"], key=compare.method_order)
     assert order == ["scaffolder", "dreamerv3", "aac", "rma_plus"]
+
+
+def test_image_keys_go_through_the_cnn_with_the_frames_on_channels():
+    """A target image stack of 4 frames enters the actor as one 4·C-channel image; a
+    privileged image reaches AAC's critic alone."""
+    from envs_mjx.core import ActionSpec, ObsSpec, image, vector
+
+    spec = ObsSpec.from_keys(camera=image(16, 16, "target"), joints=vector(3, "target"),
+                             side=image(16, 16, "privileged"))
+    agent = ppo.PPOAgent(config_lib.make_ppo_config("aac", "debug"), spec, ActionSpec(size=2),
+                         sim_size=1)
+    train_state = agent.init(jax.random.PRNGKey(0))
+    actor_cnn = train_state.params["actor"]["params"]["torso"]["cnn0"]
+    critic_torso = train_state.params["critic"]["params"]["torso"]
+    assert actor_cnn["conv0"]["kernel"].shape[2] == 4 * 3
+    assert "cnn1" not in train_state.params["actor"]["params"]["torso"]
+    assert {"cnn0", "cnn1"} <= set(critic_torso)   # the target and the privileged camera
+    obs = spec.zeros((2,))
+    carry, action = agent.act(train_state, agent.initial_carry(2), obs, jnp.array([True, True]),
+                              jax.random.PRNGKey(1), "eval")
+    assert action.shape == (2, 2) and carry["frames"]["camera"].shape == (2, 4, 16, 16, 3)
