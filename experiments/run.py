@@ -274,6 +274,9 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
     if not any(key == "agent.budget" for key, _ in overrides):
         tree = apply_dotted(tree, "agent.budget", tree.run.steps)
     if model_free:
+        if tree.agent.method != method:
+            raise UsageError(f"--agent.method={tree.agent.method} contradicts --method={method}; "
+                             f"give --method only")
         return tree
     try:
         agent_config_lib.validate_method(tree.agent.method)
@@ -434,9 +437,12 @@ def build(experiment: Experiment):
         raise UsageError(f"a --task.<field> setting of {experiment.env}: {error} (its "
                          f"settings: {', '.join(f'{k}={v}' for k, v in settings.items())})"
                          ) from None
-    try:
-        if experiment.method in agent_config_lib.MODEL_FREE_METHODS:
+    if experiment.method in agent_config_lib.MODEL_FREE_METHODS:
+        try:
             return ppo_loop.make_ppo_setup(task, experiment.agent, experiment.run)
+        except ValueError as error:  # the rollout must split into whole minibatches
+            raise UsageError(f"the PPO settings (--run.num_envs, --agent.*): {error}") from None
+    try:
         agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
         return loop.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
                                experiment.agent.batch_length)

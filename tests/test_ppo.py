@@ -274,3 +274,18 @@ def test_image_keys_go_through_the_cnn_with_the_frames_on_channels():
     carry, action = agent.act(train_state, agent.initial_carry(2), obs, jnp.array([True, True]),
                               jax.random.PRNGKey(1), "eval")
     assert action.shape == (2, 2) and carry["frames"]["camera"].shape == (2, 4, 16, 16, 3)
+
+
+def _exit_code(argv):
+    try:
+        return cli.main(argv)
+    except SystemExit as stop:   # argparse's error: flags that do not resolve
+        return stop.code
+
+
+@pytest.mark.parametrize("flag", ["--agent.minibatches=7", "--agent.method=rma_plus",
+                                  "--agent.rssm.deter=8", "--agent.clip=0"])
+def test_bad_ppo_settings_exit_2_before_training(tmp_path, flag, capsys):
+    assert _exit_code(["--env=car_flag", "--method=aac", flag, f"--logdir={tmp_path}"]) == 2
+    assert "error" in capsys.readouterr().err
+    assert not (tmp_path / "checkpoints").exists()
