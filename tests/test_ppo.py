@@ -115,11 +115,11 @@ def _agent(method: str, env: str = "car_flag"):
                          task.action_spec, ppo_loop.sim_state_size(task))
     state = task.reset(jax.random.PRNGKey(1))
     obs = jax.tree.map(lambda x: x[None], state.obs)
-    return agent, agent.init(jax.random.PRNGKey(2)), obs
+    return agent, jax.jit(agent.init)(jax.random.PRNGKey(2)), obs
 
 
 def _privileged_gradient(fn, obs):
-    grads = jax.grad(lambda o: jnp.sum(fn(o)))(obs)
+    grads = jax.jit(jax.grad(lambda o: jnp.sum(fn(o))))(obs)
     return (float(sum(jnp.sum(jnp.abs(g)) for g in jax.tree.leaves(grads["privileged"]))),
             float(sum(jnp.sum(jnp.abs(g)) for g in jax.tree.leaves(grads["target"]))))
 
@@ -148,8 +148,8 @@ def test_the_rma_regressor_targets_the_teachers_latent_with_stopped_gradients():
     carry = agent.observe(agent.initial_carry(1), obs, jnp.array([True]))
     batch = {"history": carry["history"], "sim_state": jnp.array([[0.3, -0.2, 1.0, 0.0]]),
              "valid": jnp.array([True])}
-    grads = jax.grad(lambda p: ppo_loop.adaptation_loss(agent, p["adapt"], p, norm, batch))(
-        params)
+    grads = jax.jit(jax.grad(
+        lambda p: ppo_loop.adaptation_loss(agent, p["adapt"], p, norm, batch)))(params)
     assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(grads["extrinsics"]))
     assert any(float(jnp.max(jnp.abs(g))) > 0.0 for g in jax.tree.leaves(grads["adapt"]))
     expected = jnp.mean(jnp.square(agent.student_latent(params, norm, batch["history"])
