@@ -1,0 +1,57 @@
+env: bumps_2d
+method: aac
+size: xsmall
+logdir: /tmp/ppo_results/bumps_2d/runs/aac
+run:
+  steps: 500000
+  num_envs: 32
+  train_ratio: 512.0
+  replay_size: 1000000
+  expl_until: 0
+  eval_every: 50000
+  eval_episodes: 32
+  eval_initial: true
+  save_every: 900.0
+  save_every_steps: 0
+  chunk_steps: 16384
+  max_nonfinite_streak: 10
+  seeds:
+  - 0
+  - 1
+  - 2
+  - 3
+  video: true
+  video_fps: 20
+  memory_fraction: 0.9
+  devices: 0
+  env_devices: 1
+agent:
+  method: aac
+  size: xsmall
+  lr: 0.0003
+  anneal_lr: true
+  adam_eps: 1.0e-05
+  discount: 0.99
+  gae_lambda: 0.95
+  clip: 0.2
+  clip_value: true
+  epochs: 4
+  minibatches: 8
+  value_coef: 0.5
+  entropy_coef: 0.0
+  max_grad_norm: 0.5
+  norm_adv: true
+  rollout_length: 64
+  layers: 3
+  units: 256
+  cnn_depth: 24
+  frame_stack: 4
+  obs_clip: 10.0
+  latent: 8
+  history: 30
+  adapt_lr: 0.0003
+  teacher_fraction: 0.8
+  budget: 500000
+task:
+  grid_size: 4
+  episode_length: 100
