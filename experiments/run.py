@@ -442,8 +442,8 @@ def build(experiment: Experiment):
             return ppo_loop.make_ppo_setup(task, experiment.agent, experiment.run)
         except ValueError as error:  # the rollout must split into whole minibatches
             raise UsageError(f"the PPO settings (--run.num_envs, --agent.*): {error}") from None
+    agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
     try:
-        agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
         return loop.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
                                experiment.agent.batch_length)
     except ValueError as error:  # the schedule's check of the run settings (e.g. the budget)
