@@ -187,7 +187,7 @@ class Checkpointer:
             raise CheckpointError(
                 f"no checkpoint in {self.directory} could be read ("
                 + "; ".join(f"step {bad}: {why}" for bad, why in failures) + "); move the "
-                f"folder away to start the run over, or restore it from a backup")
+                "folder away to start the run over, or restore it from a backup")
         for bad, why in failures:
             log(f"warning: the checkpoint {self.directory / str(bad)} could not be read "
                 f"({why}); resuming from the one at step {found[0]} instead")
