@@ -77,7 +77,11 @@ SECTIONS: tuple[Section, ...] = (
     Section("hand_env", "Shadow Hand env, random actions (`benchmarks.hand_env`)",
             ("num_envs", "touch", "reset", "spread_episodes"),
             ("steps_per_s", "compile_and_first_run_s"), summary_keys=("touch_overhead",)),
-    Section("arm_env", "Arm envs, random actions (`benchmarks.arm_env`)",
+    Section("task_env", "Envs with cameras, random actions (`benchmarks.task_env`)",
+            ("env", "num_envs", "cameras", "reset", "spread_episodes"),
+            ("steps_per_s", "compile_and_first_run_s")),
+    # the same measurement under the script's earlier name (arm tasks only)
+    Section("arm_env", "Arm envs, random actions (`benchmarks.arm_env`, now `task_env`)",
             ("env", "num_envs", "cameras", "reset", "spread_episodes"),
             ("steps_per_s", "compile_and_first_run_s")),
     Section("render_bench", "Camera renderer (`benchmarks.render_bench`)",

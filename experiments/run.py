@@ -423,6 +423,7 @@ def build(experiment: Experiment):
     """The loop's ``Setup`` for a resolved experiment (env, agent, schedule). A task or run
     setting that the task or the schedule refuses, and missing asset files, are UsageErrors."""
     import envs_mjx
+    from envs_mjx import assets
     from envs_mjx.assets import AssetError
     from scaffolder_jax import loop, ppo_loop
     from scaffolder_jax.agent import Agent
@@ -430,6 +431,10 @@ def build(experiment: Experiment):
     settings = {f.name: getattr(experiment.task, f.name)
                 for f in dataclasses.fields(experiment.task)}
     try:
+        # A folder the user names is checked whole, up front: a task may build its model from
+        # a copy cached earlier in the process and never read the folder.
+        if os.environ.get(assets.ENV_VAR):
+            assets.root()
         task = envs_mjx.make(experiment.env, **settings)
     except AssetError as error:
         raise UsageError(f"the {experiment.env} task's asset files: {error}") from None

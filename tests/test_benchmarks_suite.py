@@ -250,7 +250,7 @@ def test_env_and_renderer_records(quick):
     (hand,) = records["hand_env"]
     assert (hand["env"], hand["num_envs"], hand["touch"], hand["reset"]) == \
         ("blind_cube", 2, "92", "rounds")
-    (arm,) = records["arm_env"]
+    (arm,) = records["task_env"]
     assert (arm["env"], arm["num_envs"], arm["cameras"]) == ("blind_pick", 2, False)
     for record in (hand, arm):
         # 2 envs x 2 scan steps in the fastest rollout's seconds

@@ -218,6 +218,7 @@ def test_a_logdir_that_is_a_file_or_unwritable_exits_2(tmp_path, capsys):
 def test_an_incomplete_asset_folder_exits_2_naming_it(damage, tmp_path, capsys, monkeypatch):
     from envs_mjx import assets
 
+    monkeypatch.setattr(loop, "train", _must_not_train)
     folder = tmp_path / "assets"
     folder.mkdir()
     if damage == "missing_file":

@@ -294,7 +294,7 @@ class BlindLocomotion(Env):
     class Config:
         episode_length: int = 1000   # Gymnasium's HalfCheetah limit, 50 s at 20 Hz
         image_size: int = 64         # the track camera, square
-        render_camera: bool = True   # False: a zero image, no rendering (tests/debugging only)
+        render_cameras: bool = True  # False: a zero image, no rendering (tests/debugging only)
 
     def __init__(self, config: Config):
         if not isinstance(config.image_size, int) or config.image_size < 1:
@@ -320,7 +320,7 @@ class BlindLocomotion(Env):
     # -- observation ---------------------------------------------------------------------------
 
     def track(self, data: mjx.Data) -> jax.Array:
-        if not self.config.render_camera:
+        if not self.config.render_cameras:
             return jnp.zeros(self.obs_spec.privileged["track"].shape, jnp.uint8)
         return self.camera(self.scene.mjx_model, data)
 

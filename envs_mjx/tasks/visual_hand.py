@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
@@ -117,6 +119,7 @@ def opaque_floor(spec: mujoco.MjSpec) -> None:
 @dataclasses.dataclass(frozen=True)
 class VisualHandConfig(shadow_hand.HandConfig):
     image_size: int = 64
+    render_cameras: bool = True  # False: a zero image, no rendering (benchmarks/debugging only)
 
 
 class _VisualHand:
@@ -148,9 +151,13 @@ class _VisualHand:
         """The blind task's streams without the initial object state, plus the image."""
         obs = shadow_hand.observe(self.layout, data.qpos, data.qvel, touch, initial_object, goal)
         robot = obs["target"]["observation"][:2 * shadow_hand.ROBOT_JOINTS]
-        obs["target"] = {**obs["target"], "observation": robot,
-                         IMAGE_KEY: self.camera_hand(self.mjx_model, data)}
+        obs["target"] = {**obs["target"], "observation": robot, IMAGE_KEY: self.image(data)}
         return obs
+
+    def image(self, data: mjx.Data) -> jax.Array:
+        if not self.config.render_cameras:
+            return jnp.zeros(self.obs_spec.target[IMAGE_KEY].shape, jnp.uint8)
+        return self.camera_hand(self.mjx_model, data)
 
     def start_from(self, data: mjx.Data, touch, goal) -> EnvState:
         # A bank state enters as qpos on fresh data: geom and camera poses are computed here.

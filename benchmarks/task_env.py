@@ -1,17 +1,22 @@
-"""Env steps per second of the MJX arm tasks (blind_pick, wrist_pick_place, occluded_pick_place).
+"""Env steps per second of the MJX tasks with cameras, under random actions.
 
-    python -m benchmarks.arm_env --out DIR [--tasks blind_pick,wrist_pick_place,...]
-        [--envs 1024] [--variants cameras,physics] [--steps 50] [--repeats 2]
+    python -m benchmarks.task_env --out DIR [--tasks blind_pick,visual_cube,...]
+        [--envs 256,1024] [--variants cameras,physics] [--steps 50] [--repeats 2]
+
+Tasks: the arm tasks (blind_pick, wrist_pick_place, occluded_pick_place), the visual hand tasks
+(visual_cube, visual_pen: 20 physics steps, the 64x64 hand camera in the target stream) and
+blind_locomotion (5 physics steps, the 64x64 tracking camera). ``blind_cube`` has its own
+script, ``benchmarks.hand_env``, which also measures its touch variants.
 
 For every (task, env count, variant) it builds the task through the training wrappers (episode
 statistics, delayed auto-reset, vmap), jits one ``lax.scan`` of STEPS env steps with uniform
 random actions drawn inside the scan, runs it once to compile and warm up, then times REPEATS
-further runs (``block_until_ready``) and reports the fastest. One env step is 20 physics steps
-(25 Hz control) plus, in the ``cameras`` variant, every camera of the task (three 32x32 images
-for blind_pick, three 64x64 for the pick-and-place tasks; auto-resets render their first frame
-too). The ``physics`` variant is the same env with ``render_cameras=False`` (zero images), which
+further runs (``block_until_ready``) and reports the fastest. One env step is 20 physics steps for
+the arm and hand tasks (25 Hz control), 5 for blind_locomotion (20 Hz), plus, in the ``cameras``
+variant, every camera of the task (three 32x32 images for blind_pick, three 64x64 for the
+pick-and-place tasks, one 64x64 for the others; auto-resets render their first frame too). The ``physics`` variant is the same env with ``render_cameras=False`` (zero images), which
 splits the step time into physics and rendering. Each result is one JSON line (``"bench":
-"arm_env"``), printed and appended to ``DIR/<date>-<card>.jsonl`` (benchmarks.common) as soon
+"task_env"``), printed and appended to ``DIR/<date>-<card>.jsonl`` (benchmarks.common) as soon
 as it is measured.
 """
 
@@ -33,8 +38,13 @@ with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import no
 
     from envs_mjx import make
     from envs_mjx.core import wrap_for_training
+    from envs_mjx.tasks import blind_locomotion, gripper, shadow_hand
 
-TASKS = ("blind_pick", "wrist_pick_place", "occluded_pick_place")
+# task -> physics steps per env step
+PHYSICS_STEPS = {"blind_pick": gripper.SUBSTEPS, "wrist_pick_place": gripper.SUBSTEPS,
+                 "occluded_pick_place": gripper.SUBSTEPS, "visual_cube": shadow_hand.SUBSTEPS,
+                 "visual_pen": shadow_hand.SUBSTEPS, "blind_locomotion": blind_locomotion.SUBSTEPS}
+TASKS = tuple(PHYSICS_STEPS)
 VARIANTS = ("cameras", "physics")
 
 
@@ -80,9 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 1 or args.repeats < 1 or min(env_counts) < 1:
         parser.error("--steps, --repeats and every --envs value must be positive")
     path = common.results_path(args.out)
-    base = {"date": common.utc_date(), "card": common.card_name(), "bench": "arm_env",
+    base = {"date": common.utc_date(), "card": common.card_name(), "bench": "task_env",
             "device_kind": jax.devices()[0].device_kind,
-            "command": common.command_line(argv, "benchmarks.arm_env"),
+            "command": common.command_line(argv, "benchmarks.task_env"),
             "git_sha": common.git_sha()}
     for task in tasks:
         for num_envs in env_counts:
@@ -90,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
                 result = measure(task, variant, num_envs, args.steps, args.repeats, args.spread)
                 _emit(path, {**base, "env": task, "num_envs": num_envs,
                              "cameras": variant == "cameras", "reset": args.reset, **result,
-                             "scan_steps": args.steps, "physics_steps_per_env_step": 20})
+                             "scan_steps": args.steps,
+                             "physics_steps_per_env_step": PHYSICS_STEPS[task]})
     return 0
 
 
