@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import yaml
 
@@ -168,6 +169,32 @@ def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
     assert sorted((s["step"], s["policy"]) for s in scores) == [
         (0, "explore"), (0, "target"), (steps, "explore"), (steps, "target")]
     assert all(0.0 <= s["score"] <= 1.0 for s in scores)
+    videos = sorted(p.name for p in (logdir / "videos").iterdir())
+    assert videos == [f"eval_target_{0:09d}.gif", f"eval_target_{steps:09d}.gif"]
+    assert (logdir / "checkpoints" / str(steps)).is_dir()
+
+
+# Each newer MJX task through the same command: prefill, one chunk of scaffolder updates, the
+# evaluations with their videos (the hand camera's and the track camera's task.render) and a
+# checkpoint. 25-step episodes (and a bank of 8 settled hand states) keep evaluation short.
+NEW_TASKS = {"visual_cube": ("--task.reset_bank_size=8",),
+             "visual_pen": ("--task.reset_bank_size=8",),
+             "blind_locomotion": ()}
+
+
+@pytest.mark.parametrize("env", sorted(NEW_TASKS))
+def test_the_run_command_completes_a_debug_run_of_each_newer_task(env, tmp_path):
+    logdir = tmp_path / env
+    steps = 78   # debug: prefill of 46 env steps, then one chunk of 32
+    result = run_cli(f"--env={env}", "--configs=debug", f"--steps={steps}",
+                     "--task.episode_length=25", *NEW_TASKS[env], f"--logdir={logdir}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = read_jsonl(logdir / "metrics.jsonl")
+    assert metrics[-1]["step"] == steps and metrics[-1]["counters/updates"] == 32
+    assert all(np.isfinite(v) for k, v in metrics[-1].items() if k.startswith("loss/"))
+    scores = read_jsonl(logdir / "scores.jsonl")
+    assert sorted((s["step"], s["policy"]) for s in scores) == [
+        (0, "explore"), (0, "target"), (steps, "explore"), (steps, "target")]
     videos = sorted(p.name for p in (logdir / "videos").iterdir())
     assert videos == [f"eval_target_{0:09d}.gif", f"eval_target_{steps:09d}.gif"]
     assert (logdir / "checkpoints" / str(steps)).is_dir()

@@ -31,7 +31,7 @@ EVAL_EPISODES = 64          # behind every success rate below
 PROBE_STEPS = 3_000         # env steps (= updates at the debug train ratio) per probe run
 CUE_STEPS = 3_000
 NAV_STEPS = 20_000
-NAV_MIN_SUCCESS = 0.5
+NAV_MIN_SUCCESS = 0.85
 VALUE_TOLERANCE = 0.10      # relative
 # The probes' settings. Learning rates of 1e-3: at the debug size (32 units) the defaults (1e-4
 # for the world model, 3e-5 for actor and critic) move a critic by 0.001 in 3,000 updates. No
@@ -92,12 +92,13 @@ def assert_close(measured, expected, what: str):
         f"{what}: {measured:.3f}, analytic {expected:.3f} (tolerance {tolerance:.3f})")
 
 
-# blind_nav keeps DreamerV3's free nats (its observations hold several nats); the world model
-# learns at 1e-3 and actor and critic at 1e-4: at the debug size the defaults (1e-4, 3e-5) need
-# about 10k updates before the reward head beats its base rate and 30k to solve the grid, and
-# 1e-3 everywhere solves it sooner (0.91 at 8k updates) but then collapses (0.06 at 14k).
-NAV_FLAGS = ("--agent.model_opt.lr=1e-3", "--agent.actor_opt.lr=1e-4",
-             "--agent.critic_opt.lr=1e-4")
+# blind_nav keeps DreamerV3's free nats (its observations hold several nats) and the default
+# actor and critic learning rates (3e-5); only the world model learns faster, at 1e-3. At the
+# debug size the default world-model rate (1e-4) needs about 10k updates before the reward head
+# beats its base rate and 30k to solve the grid; with 1e-3 for the world model, seeds 0-3 reach
+# 0.95-0.98 from 16-20k updates on; with actor and critic at 1e-4 as well, seed 0 wavers between
+# 0.77 and 0.88 from 16k to 32k updates.
+NAV_FLAGS = ("--agent.model_opt.lr=1e-3",)
 
 
 # --------------------------------------------------------------------------------------------
@@ -207,5 +208,5 @@ def test_target_only_critic_predicts_the_average(privileged_runs):
 def test_privileged_dreamer_solves_a_small_blind_nav(tmp_path):
     _, _, scores = train(tmp_path, "blind_nav", "dreamerv3_privileged", NAV_STEPS,
                          "--task.grid_size=5", "--task.episode_length=10", *NAV_FLAGS)
-    # random walk: 0.16-0.27 (5 x 5 grid, 10 steps); this run reached 0.64 on the 2-core CPU
+    # random walk: 0.16-0.27 (5 x 5 grid, 10 steps)
     assert scores["target"]["score"] >= NAV_MIN_SUCCESS, scores["target"]
