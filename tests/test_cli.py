@@ -177,8 +177,9 @@ def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
 # Each newer MJX task through the same command: prefill, one chunk of scaffolder updates, the
 # evaluations with their videos (the hand camera's and the track camera's task.render) and a
 # checkpoint. 25-step episodes (and a bank of 8 settled hand states) keep evaluation short.
+# visual_pen runs through the same code path as visual_cube (the hand camera in the
+# target stream), so one visual hand task covers it here.
 NEW_TASKS = {"visual_cube": ("--task.reset_bank_size=8",),
-             "visual_pen": ("--task.reset_bank_size=8",),
              "blind_locomotion": ()}
 
 
