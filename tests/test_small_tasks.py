@@ -214,6 +214,22 @@ def test_bumps_2d_target_stream_feels_bumps_only_under_the_finger(bumps):
     assert float(on_row.obs["target"]["obs"][touch, 2]) in (0.0, 1.0)   # θ 0 or 4: big bump
 
 
+def test_bumps_2d_diagnostic_shows_the_visited_flags_as_privileged_only():
+    env = make("bumps_2d", privileged_visited=True)
+    assert dict(env.obs_spec.privileged)["visited"].shape == (2,)
+    start = env.reset_to(finger=(0, 0), big=(1, 0), small=(3, 0))
+    states = rollout_fn(env)(start, bumps_actions([R, R, R, L, L]))
+    # (big, small) visited after each move: onto big, off, onto small, off, back onto big
+    np.testing.assert_array_equal(states.obs["privileged"]["visited"][:5],
+                                  [[1, 0], [1, 0], [1, 1], [1, 1], [1, 1]])
+    np.testing.assert_array_equal(states.obs["privileged"]["visited"],
+                                  states.info["sim_state"][:, 6:])
+    plain = rollout_fn(make("bumps_2d"))(make("bumps_2d").reset_to((0, 0), (1, 0), (3, 0)),
+                                         bumps_actions([R, R, R, L, L]))
+    np.testing.assert_array_equal(states.obs["target"]["obs"], plain.obs["target"]["obs"])
+    assert "visited" not in plain.obs["privileged"]
+
+
 def test_bumps_2d_resets_follow_the_placement_rules(bumps):
     _, _, reset = bumps
     states = reset(reset_keys())

@@ -72,12 +72,15 @@ def deflection(action: jax.Array, on_big: jax.Array, on_small: jax.Array) -> jax
     return jnp.where(on_big, big_theta, jnp.where(on_small, small_theta, THETA_FLAT))
 
 
-def observe(physics: BumpsPhysics, grid_size: int) -> dict:
+def observe(physics: BumpsPhysics, grid_size: int, privileged_visited: bool = False) -> dict:
     scale = 1.0 / (grid_size - 1)
     feel = jnp.stack([physics.theta / THETA_MAX, physics.prev_action / (len(MOVES) - 1)])
     bumps = jnp.concatenate([physics.big, physics.small]) * scale
+    privileged = {"bumps": bumps.astype(jnp.float32)}
+    if privileged_visited:
+        privileged["visited"] = physics.visited.astype(jnp.float32)
     return {"target": {"obs": jnp.concatenate([physics.finger * scale, feel]).astype(jnp.float32)},
-            "privileged": {"bumps": bumps.astype(jnp.float32)}}
+            "privileged": privileged}
 
 
 def sim_state(physics: BumpsPhysics, grid_size: int) -> jax.Array:
@@ -107,6 +110,9 @@ class Bumps2D(Env):
     class Config:
         grid_size: int = 4
         episode_length: int = 100
+        # Diagnostic, not the paper's task: also show the privileged stream the two visited
+        # flags, the only part of the reward's condition that o⁺ otherwise leaves to memory.
+        privileged_visited: bool = False
 
     def __init__(self, config: "Bumps2D.Config"):
         if config.grid_size < 2:
@@ -116,7 +122,10 @@ class Bumps2D(Env):
             raise ValueError(f"episode_length must be >= 1, got {config.episode_length}")
         self.config = config
         self.episode_length = config.episode_length
-        self.obs_spec = ObsSpec.from_keys(obs=vector(4, "target"), bumps=vector(4, "privileged"))
+        privileged = {"bumps": vector(4, "privileged")}
+        if config.privileged_visited:
+            privileged["visited"] = vector(2, "privileged")
+        self.obs_spec = ObsSpec.from_keys(obs=vector(4, "target"), **privileged)
         self.action_spec = ActionSpec(size=len(MOVES), discrete=True)
 
     def reset_to(self, finger: jax.Array, big: jax.Array, small: jax.Array) -> EnvState:
@@ -127,7 +136,7 @@ class Bumps2D(Env):
             small=jnp.asarray(small, jnp.int32), visited=jnp.zeros(2, bool),
             theta=jnp.asarray(THETA_FLAT, jnp.int32), prev_action=jnp.asarray(STAY, jnp.int32))
         size = self.config.grid_size
-        return initial_state(physics, observe(physics, size),
+        return initial_state(physics, observe(physics, size, self.config.privileged_visited),
                              info={"sim_state": sim_state(physics, size)},
                              metrics={"success": 0.0})
 
@@ -137,6 +146,7 @@ class Bumps2D(Env):
     def _step(self, state, action):
         size = self.config.grid_size
         physics, success = touch_step(state.physics, jnp.argmax(action), size)
-        return next_state(state, physics, observe(physics, size), reward=success,
+        return next_state(state, physics,
+                          observe(physics, size, self.config.privileged_visited), reward=success,
                           terminated=success, info={"sim_state": sim_state(physics, size)},
                           metrics={"success": success})
