@@ -27,6 +27,7 @@ _TASKS: dict[str, tuple[str, str]] = {
     "blind_locomotion": ("envs_mjx.tasks.blind_locomotion", "BlindLocomotion"),
     "blind_pen": ("envs_mjx.tasks.blind_pen", "BlindPen"),
     "blind_pick": ("envs_mjx.tasks.blind_pick", "BlindPick"),
+    "noisy_monkey": ("envs_mjx.tasks.noisy_monkey", "NoisyMonkey"),
     "wrist_pick_place": ("envs_mjx.tasks.pick_place", "WristPickPlace"),
     "occluded_pick_place": ("envs_mjx.tasks.pick_place", "OccludedPickPlace"),
     "visual_cube": ("envs_mjx.tasks.visual_hand", "VisualCube"),
