@@ -24,7 +24,7 @@ _HAND = (2, 40, {"reset_bank_size": 16})
 PHYSICS_PROFILE = {
     "blind_cube": _HAND, "blind_pen": _HAND, "visual_cube": _HAND, "visual_pen": _HAND,
     "blind_pick": (2, 40, {}), "wrist_pick_place": (2, 40, {}), "occluded_pick_place": (2, 40, {}),
-    "blind_locomotion": (2, 40, {}),
+    "blind_locomotion": (2, 40, {}), "noisy_monkey": (2, 40, {}),
 }
 
 

@@ -175,11 +175,12 @@ def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
 
 
 # Each newer MJX task through the same command: prefill, one chunk of scaffolder updates, the
-# evaluations with their videos (the hand camera's and the track camera's task.render) and a
-# checkpoint. 25-step episodes (and a bank of 8 settled hand states) keep evaluation short.
+# evaluations with their videos (task.render: the hand camera, the track camera, the gibbon's
+# side view) and a checkpoint. 25-step episodes (and a bank of 8 settled hand states) keep
+# evaluation short.
 NEW_TASKS = {"visual_cube": ("--task.reset_bank_size=8",),
              "visual_pen": ("--task.reset_bank_size=8",),
-             "blind_locomotion": ()}
+             "blind_locomotion": (), "noisy_monkey": ()}
 
 
 @pytest.mark.parametrize("env", sorted(NEW_TASKS))

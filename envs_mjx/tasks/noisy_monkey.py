@@ -24,8 +24,9 @@ Where the MJX version differs from the original:
   The torso is authored upright, so pitch 0 is hanging straight (the original's 90° reset pitch
   turns its sideways-authored torso upright; the posture term penalises |pitch| ≥ 0.7 from
   upright either way). No contacts: every geom has contype = conaffinity = 0.
-- **Reset ankles** are at −60°, the end of the ankle range (the original's −90° lies outside
-  the ±60° range used here).
+- **Reset ankles** are at −55°, just inside the ankle range (the original's −90° lies outside
+  the ±60° range used here; a pose exactly on the limit would leave it to float rounding
+  whether the limit constraint is on in the first step).
 - **Grab**: each hand has a ``connect`` equality to its own mocap anchor; a grab moves the
   anchor to the hand and switches the equality on (``eq_active`` in ``mjx.Data``), a release
   switches it off. The constraint is soft (MuJoCo's solver), so a hanging hand sags a few
@@ -129,15 +130,17 @@ HOLD_BONUS = 10.0
 KNEE_TARGET = math.radians(110)
 POSTURE_LIMIT = 0.7
 RESET_ROOT = (0.0, 0.6, 0.0)    # x, z, pitch
-RESET_ANKLE = math.radians(-60)
+RESET_ANKLE = math.radians(-55)   # inside the ±60° range, off its edge
 HOLDS = reference_script.hold_positions().astype(np.float32)
+HOLD_SPACING = reference_script.HOLD_SPACING
+HOLD_RADIUS = 0.03                # drawn only
 NUM_HOLDS = len(HOLDS)
 STATE_SIZE = 71
 
-COLORS = {"body": (0.55, 0.4, 0.3, 1.0), "hand": (0.3, 0.2, 0.15, 1.0),
+COLORS = {"body": (0.55, 0.4, 0.3, 1.0), "hand": (0.25, 0.25, 0.25, 1.0),
           "hold": (0.85, 0.75, 0.2, 1.0)}
 CAMERA = "side"
-CAMERA_OFFSET = (0.0, -2.2, 0.15)   # from the torso, looking along +y
+CAMERA_OFFSET = (0.0, -1.6, 0.15)   # from the torso, looking along +y
 CAMERA_FOVY = 50.0
 
 
@@ -211,7 +214,7 @@ def _add_handholds_and_anchors(spec: mujoco.MjSpec):
     """Handholds are drawn only; the anchors are massless mocap bodies the hands connect to."""
     for k, pos in enumerate(HOLDS):
         spec.worldbody.add_geom(name=f"hold{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE,
-                                size=[0.025, 0, 0], pos=pos.tolist(), material="hold",
+                                size=[HOLD_RADIUS, 0, 0], pos=pos.tolist(), material="hold",
                                 contype=0, conaffinity=0)
     for side in HANDS:
         spec.worldbody.add_body(name=f"{side}_anchor", mocap=True)
@@ -273,7 +276,7 @@ def arm_angles_to(offset_x: float, offset_z: float) -> tuple[float, float]:
 
 
 def reset_qpos() -> np.ndarray:
-    """Torso at (0, 0.6), upright; knees 110°, ankles −60°; both arms bent so that each hand is
+    """Torso at (0, 0.6), upright; knees 110°, ankles −55°; both arms bent so that each hand is
     straight above its shoulder at the handholds' height (the left one on handhold 0)."""
     x, z, pitch = RESET_ROOT
     shoulder, elbow = arm_angles_to(0.0, HOLDS[0, 2] - (z + CHEST))
