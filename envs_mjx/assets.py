@@ -4,7 +4,10 @@ exported copy.
 The suite never imports ``gymnasium_robotics`` or ``gymnasium`` and never downloads anything: it
 reads the MJCF files that the installed *distributions* ship (found with ``importlib.metadata``,
 so the packages' own imports never run) and edits them in code with ``mujoco.MjSpec``. No
-third-party XML or mesh is committed to this repository.
+XML or mesh of those wheels is committed to this repository. (``blind_deaf_piano``'s RoboPianist
+files are the exception: its wheel does not install on Python 3.12, so they are vendored as
+package data in ``envs_mjx/data/robopianist`` with their Apache-2.0 licence and notice, and
+need no export.)
 
 Two sources, both MIT-licensed: gymnasium-robotics (the Shadow Hand and Fetch models, with the
 asset notices of its ``LICENSE.md``) and gymnasium (``half_cheetah.xml``, Copyright (c) 2016

@@ -24,6 +24,7 @@ _TASKS: dict[str, tuple[str, str]] = {
     "probe_cue": ("envs_mjx.tasks.probes", "ProbeCue"),
     "probe_privileged_cue": ("envs_mjx.tasks.probes", "ProbePrivilegedCue"),
     "blind_cube": ("envs_mjx.tasks.blind_cube", "BlindCube"),
+    "blind_deaf_piano": ("envs_mjx.tasks.blind_deaf_piano", "BlindDeafPiano"),
     "blind_locomotion": ("envs_mjx.tasks.blind_locomotion", "BlindLocomotion"),
     "blind_pen": ("envs_mjx.tasks.blind_pen", "BlindPen"),
     "blind_pick": ("envs_mjx.tasks.blind_pick", "BlindPick"),

@@ -24,8 +24,12 @@ _HAND = (2, 40, {"reset_bank_size": 16})
 PHYSICS_PROFILE = {
     "blind_cube": _HAND, "blind_pen": _HAND, "visual_cube": _HAND, "visual_pen": _HAND,
     "blind_pick": (2, 40, {}), "wrist_pick_place": (2, 40, {}), "occluded_pick_place": (2, 40, {}),
-    "blind_locomotion": (2, 40, {}),
+    "blind_locomotion": (2, 40, {}), "blind_deaf_piano": (2, 40, {}),
 }
+
+# Tasks whose reset is deterministic by definition (docs/tasks.md §5.3): every key and every env
+# of a batch start from the same state.
+DETERMINISTIC_RESET = {"blind_deaf_piano"}
 
 
 def _digest(obs) -> dict:
@@ -138,9 +142,13 @@ def test_same_key_same_trajectory(run):
         np.testing.assert_array_equal(a, b)
 
 
-def test_different_keys_different_resets(run):
+def test_different_keys_different_resets(run, request):
     _, results = run
     first_a, first_b = results[0][0], results[2][0]
+    if request.node.callspec.params["run"] in DETERMINISTIC_RESET:
+        for a, b in zip(jax.tree.leaves(first_a.obs), jax.tree.leaves(first_b.obs)):
+            np.testing.assert_array_equal(a, b)
+        return
     differs = [bool(jnp.any(a != b)) for a, b in zip(jax.tree.leaves(first_a.obs),
                                                        jax.tree.leaves(first_b.obs))]
     assert any(differs), "two reset keys gave the same initial observations"
