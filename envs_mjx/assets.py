@@ -6,8 +6,9 @@ reads the MJCF files that the installed *distributions* ship (found with ``impor
 so the packages' own imports never run) and edits them in code with ``mujoco.MjSpec``. No
 XML or mesh of those wheels is committed to this repository. (``blind_deaf_piano``'s RoboPianist
 files are the exception: its wheel does not install on Python 3.12, so they are vendored as
-package data in ``envs_mjx/data/robopianist`` with their Apache-2.0 licence and notice, and
-need no export.)
+package data in ``envs_mjx/data/robopianist`` with their Apache-2.0 licence and notice. They are
+addressed as ``robopianist/<name>`` (:data:`ROBOPIANIST_PREFIX`) and exported with the rest, so
+that an exported folder holds every third-party file the suite reads.)
 
 Two sources, both MIT-licensed: gymnasium-robotics (the Shadow Hand and Fetch models, with the
 asset notices of its ``LICENSE.md``) and gymnasium (``half_cheetah.xml``, Copyright (c) 2016
@@ -20,8 +21,8 @@ A host without that distribution (e.g. a bare GPU box) gets the files from a fol
     python -m envs_mjx.assets export DIR
 
 on a machine that has it, then points the suite at that folder with ``SCAFFOLDER_ASSETS=DIR``.
-The export copies only :data:`SUITE_FILES` and :data:`GYMNASIUM_FILES` (about 2 MB) with the
-licence files and a ``MANIFEST.json`` naming the source versions and each file's SHA-256.
+The export copies only :data:`SUITE_FILES`, :data:`GYMNASIUM_FILES` and
+:data:`ROBOPIANIST_FILES` (about 2 MB) with the licence files and a ``MANIFEST.json`` naming the source versions and each file's SHA-256.
 """
 
 from __future__ import annotations
@@ -71,6 +72,13 @@ _GYMNASIUM_ASSETS = "gymnasium/envs/mujoco/assets"
 _GYMNASIUM_WHEEL_LICENSE = "gymnasium-{version}.dist-info/licenses/LICENSE"
 GYMNASIUM_LICENSE = "LICENSE.gymnasium"  # gymnasium's MIT licence, in the export
 GYMNASIUM_FILES = ("half_cheetah.xml",)   # relative to gymnasium's assets folder
+
+# The third source: RoboPianist's files vendored in this package (blind_deaf_piano), with their
+# LICENSE and NOTICE; exported under ROBOPIANIST_PREFIX.
+ROBOPIANIST_PREFIX = "robopianist/"
+ROBOPIANIST_DIR = pathlib.Path(__file__).resolve().parent / "data" / "robopianist"
+ROBOPIANIST_FILES = ("LICENSE", "NOTICE", "right_hand.xml", "left_hand.xml",
+                     "twinkle-twinkle-trimmed.mid", "twinkle_goal.npy", "twinkle_fingering.npy")
 
 
 class AssetError(FileNotFoundError):
@@ -134,12 +142,15 @@ def path(relative: str) -> pathlib.Path:
     from_gymnasium = relative.startswith(GYMNASIUM_PREFIX)
     if from_gymnasium and not exported:
         location = _gymnasium_root() / relative.removeprefix(GYMNASIUM_PREFIX)
+    elif relative.startswith(ROBOPIANIST_PREFIX) and not exported:
+        location = ROBOPIANIST_DIR / relative.removeprefix(ROBOPIANIST_PREFIX)
     else:
         location = root() / relative
     if not location.is_file():
         source = (f"{ENV_VAR}={os.environ[ENV_VAR]}" if exported
                   else GYMNASIUM if from_gymnasium else DISTRIBUTION)
-        names = SUITE_FILES + tuple(GYMNASIUM_PREFIX + f for f in GYMNASIUM_FILES)
+        names = (SUITE_FILES + tuple(GYMNASIUM_PREFIX + f for f in GYMNASIUM_FILES)
+                 + tuple(ROBOPIANIST_PREFIX + f for f in ROBOPIANIST_FILES))
         raise AssetError(f"asset {relative!r} not found in {source} ({location}); the "
                          f"suite's files are {', '.join(names)}")
     return location
@@ -177,6 +188,11 @@ def export(directory: str | os.PathLike) -> list[pathlib.Path]:
         destination = target / (GYMNASIUM_PREFIX + relative)
         destination.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(gymnasium_source / relative, destination)
+        copied.append(destination)
+    for relative in ROBOPIANIST_FILES:
+        destination = target / (ROBOPIANIST_PREFIX + relative)
+        destination.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(ROBOPIANIST_DIR / relative, destination)
         copied.append(destination)
     version = importlib.metadata.version(DISTRIBUTION)
     for name, wheel_licence, exported_licence in (

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from envs_mjx import registry
+from envs_mjx import assets, registry
 from envs_mjx.core import wrap_for_training
 from envs_mjx.tasks import blind_deaf_piano as piano
 
@@ -395,7 +395,7 @@ def _expected_terms(task, t, action, physics):
     return {"key_press_reward": key_press,
             "sustain_reward": float(_tol(goal[-1] - pedal_down, 0.0, 0.05, 0.5)),
             "energy_reward": -0.005 * np.sum(np.abs(physics.actuator_force)
-                                             * np.abs(physics.actuator_velocity)),
+                                             * np.abs(physics._impl.actuator_velocity)),
             "fingering_reward": fingering,
             "forearm_reward": 0.0 if touching else 0.5}
 
@@ -499,3 +499,16 @@ def test_the_registry_builds_it_and_rejects_bad_overrides():
         registry.make("blind_deaf_piano", episode_length=1000)
     with pytest.raises(ValueError, match="max_contact_points"):
         registry.make("blind_deaf_piano", max_contact_points=0)
+
+
+def test_exported_assets_hold_the_piano_files(tmp_path, monkeypatch):
+    song = piano.load_song()
+    copied = assets.export(tmp_path / "exported")
+    names = {p.relative_to(tmp_path / "exported").as_posix() for p in copied}
+    assert {assets.ROBOPIANIST_PREFIX + f for f in assets.ROBOPIANIST_FILES} <= names
+    assert "Apache License" in (tmp_path / "exported/robopianist/LICENSE").read_text()
+    # a host pointed at the exported copy reads the piano files from there, unchanged
+    monkeypatch.setenv(assets.ENV_VAR, str(tmp_path / "exported"))
+    assert assets.path(piano.HAND_FILES["rh"]) == tmp_path / "exported/robopianist/right_hand.xml"
+    np.testing.assert_array_equal(np.load(assets.path(piano.GOAL_FILE)), song.goal)
+    np.testing.assert_array_equal(np.load(assets.path(piano.FINGERING_FILE)), song.finger_keys)

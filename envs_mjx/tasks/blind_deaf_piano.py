@@ -45,7 +45,13 @@ RoboPianist 1.0.10's, vendored in ``envs_mjx/data/robopianist`` with their Apach
   the inertials their XML states (every body has one, none comes from a mesh). Contact
   selection uses contype/conaffinity bits, which pick exactly these 441 pairs; MJX keeps the
   ``max_geom_pairs`` capsule-box pairs whose bounding spheres are nearest and at most
-  ``max_contact_points`` contacts.
+  ``max_contact_points`` contacts. Two consequences, both of MJX and not of the model: the
+  ranking is by bounding spheres about the key centres (a white key's is 7.7 cm across its
+  half-length), a poor proxy for a fingertip-to-key distance, so with many fingertips near the
+  keys a touching pair can fall outside the kept ones; and MJX's capsule-box test misses some
+  contacts that C MuJoCo finds where a capsule's end meets a key's side edge (seen on black
+  keys). Away from contacts MJX follows C MuJoCo to within a few 1e-3 rad over 50 physics
+  steps (tests/test_piano.py).
 - **Piano**: RoboPianist's 88-key layout and key dimensions, but only the keys from 5 semitones
   below the piece's lowest note to 5 above its highest (C3…A5 ± 5: 44 keys, computed from the
   note table) are hinged and collide; the rest are fixed, read 0, and the observation keeps its
@@ -57,7 +63,10 @@ RoboPianist 1.0.10's, vendored in ``envs_mjx/data/robopianist`` with their Apach
   the simulated keys) and ``forearm_ty`` (0–0.06 m), position servos with kp 300 and critical
   damping, as RoboPianist adds them. Gravity compensation through ``body_gravcomp``.
 - **Solver**: Newton, pyramidal cone, 8 iterations and 8 line-search steps (tasks.md §5.3), timestep
-  0.005 s, 10 substeps per control step; impratio 10 as the hand models set it.
+  0.005 s, 10 substeps per control step; impratio 10 as the hand models set it. After a large
+  change of the servo targets, 8 line-search steps leave MJX's solve of the hand joints'
+  friction loss short of C MuJoCo's answer (up to about 2e-3 rad over 50 physics steps; with
+  16 steps the two agree to 1e-5).
 - **Observation timing**: RoboPianist's last observation of an episode repeats the previous
   goal; here every observation shows rows t..t+10, zero past the song's end.
 - **F1**: pooled over the episode's (step, key) pairs (tasks.md §5.3); RoboPianist's evaluation
@@ -78,12 +87,14 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx import render
+from envs_mjx import assets, render
 from envs_mjx.core import ActionSpec, Env, EnvState, ObsSpec, initial_state, next_state, vector
 from envs_mjx.tasks import piano_music
 
-HAND_FILES = {"rh": piano_music.DATA_DIR / "right_hand.xml",
-              "lh": piano_music.DATA_DIR / "left_hand.xml"}
+# read through envs_mjx.assets, so that SCAFFOLDER_ASSETS points the task at an exported copy
+HAND_FILES = {"rh": "robopianist/right_hand.xml", "lh": "robopianist/left_hand.xml"}
+GOAL_FILE = "robopianist/" + piano_music.GOAL_FILE.name
+FINGERING_FILE = "robopianist/" + piano_music.FINGERING_FILE.name
 HANDS = ("rh", "lh")            # the action and the model list the right hand first
 
 PHYSICS_DT = 0.005
@@ -187,8 +198,8 @@ class Song:
 
 @functools.lru_cache(maxsize=1)
 def load_song() -> Song:
-    return Song(goal=np.load(piano_music.GOAL_FILE).astype(np.float32),
-                finger_keys=np.load(piano_music.FINGERING_FILE).astype(np.int32))
+    return Song(goal=np.load(assets.path(GOAL_FILE)).astype(np.float32),
+                finger_keys=np.load(assets.path(FINGERING_FILE)).astype(np.int32))
 
 
 def padded(table: np.ndarray, fill) -> np.ndarray:
@@ -259,7 +270,7 @@ def _unprefixed_hand(side: str) -> mujoco.MjSpec:
     """The hand file with its own ``rh_`` / ``lh_`` name prefix removed from every name and name
     reference: attaching adds the prefix back to all of them, materials included, so the two
     hands' names never clash."""
-    text = HAND_FILES[side].read_text()
+    text = assets.path(HAND_FILES[side]).read_text()
     return mujoco.MjSpec.from_string(text.replace(f'"{side}_', '"'))
 
 

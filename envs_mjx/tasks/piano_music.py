@@ -39,7 +39,9 @@ import sys
 
 import numpy as np
 
-DATA_DIR = pathlib.Path(__file__).resolve().parent.parent / "data" / "robopianist"
+from envs_mjx import assets
+
+DATA_DIR = assets.ROBOPIANIST_DIR
 MIDI_FILE = DATA_DIR / "twinkle-twinkle-trimmed.mid"
 GOAL_FILE = DATA_DIR / "twinkle_goal.npy"
 FINGERING_FILE = DATA_DIR / "twinkle_fingering.npy"
