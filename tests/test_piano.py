@@ -54,7 +54,7 @@ def first(wrapped):
 
 
 # --------------------------------------------------------------------------------------------
-# Helpers: names looked up in the C model, NumPy formulas
+# Names looked up in the C model, NumPy formulas
 # --------------------------------------------------------------------------------------------
 
 
@@ -154,6 +154,9 @@ def test_the_model_goes_to_mjx_and_has_the_specified_sizes(task):
                                        + [piano.key_name(k) for k in hinged])
     assert {int(model.geom(name).type[0]) for name in tips} == {int(mujoco.mjtGeom.mjGEOM_CAPSULE)}
     assert model.nmesh == 0
+    # every fingertip-key pair reaches the narrow phase; only the contacts are capped
+    assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs") < 0
+    assert model.numeric("max_contact_points").data[0] == 20
     hand_bodies = [b for b in range(model.nbody) if model.body(b).name[:3] in ("rh_", "lh_")]
     assert len(hand_bodies) > 40 and np.all(model.body_gravcomp[hand_bodies] == 1.0)
 
@@ -499,6 +502,8 @@ def test_the_registry_builds_it_and_rejects_bad_overrides():
         registry.make("blind_deaf_piano", episode_length=1000)
     with pytest.raises(ValueError, match="max_contact_points"):
         registry.make("blind_deaf_piano", max_contact_points=0)
+    with pytest.raises(ValueError, match="max_geom_pairs"):
+        registry.make("blind_deaf_piano", max_geom_pairs=-1)
 
 
 def test_exported_assets_hold_the_piano_files(tmp_path, monkeypatch):

@@ -43,15 +43,16 @@ RoboPianist 1.0.10's, vendored in ``envs_mjx/data/robopianist`` with their Apach
   ``primitive_fingertip_collisions``), the forearm box is the bounding box of the forearm's
   collision mesh; both are stored as numbers below, so no mesh file is needed. The bodies keep
   the inertials their XML states (every body has one, none comes from a mesh). Contact
-  selection uses contype/conaffinity bits, which pick exactly these 441 pairs; MJX keeps the
-  ``max_geom_pairs`` capsule-box pairs whose bounding spheres are nearest and at most
-  ``max_contact_points`` contacts. Two consequences, both of MJX and not of the model: the
-  ranking is by bounding spheres about the key centres (a white key's is 7.7 cm across its
-  half-length), a poor proxy for a fingertip-to-key distance, so with many fingertips near the
-  keys a touching pair can fall outside the kept ones; and MJX's capsule-box test misses some
-  contacts that C MuJoCo finds where a capsule's end meets a key's side edge (seen on black
-  keys). Away from contacts MJX follows C MuJoCo to within a few 1e-3 rad over 50 physics
-  steps (tests/test_piano.py).
+  selection uses contype/conaffinity bits, which pick exactly these 441 pairs. MJX's broad
+  phase, when ``max_geom_pairs`` is set, keeps the pairs whose bounding spheres are nearest;
+  about the key centres those spheres are a poor proxy for a fingertip's distance to a key (a
+  white key's has a 7.7 cm radius), and with a cap of 20 more than half of the touching
+  fingertip-key pairs of random play were culled (none with 80; the worst rank seen was 74
+  of 440). So by default nothing is culled: all 440 capsule-box pairs are tested and
+  ``max_contact_points`` (20, the deepest) caps the contacts, two per touching pair. MJX's
+  capsule-box test still misses some contacts that C MuJoCo finds where a capsule's end meets
+  a key's side edge (seen on black keys). Away from contacts MJX follows C MuJoCo to within a
+  few 1e-3 rad over 50 physics steps (tests/test_piano.py).
 - **Piano**: RoboPianist's 88-key layout and key dimensions, but only the keys from 5 semitones
   below the piece's lowest note to 5 above its highest (C3…A5 ± 5: 44 keys, computed from the
   note table) are hinged and collide; the rest are fixed, read 0, and the observation keeps its
@@ -403,7 +404,8 @@ def build_spec(song: Song, max_geom_pairs: int, max_contact_points: int) -> mujo
     camera = spec.worldbody.add_camera(name=VIDEO_CAMERA, pos=position, fovy=50.0)
     camera.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
     camera.alt.xyaxes = render.look_at_xyaxes(position, target)
-    spec.add_numeric(name="max_geom_pairs", data=[max_geom_pairs])
+    if max_geom_pairs:      # no numeric: MJX's broad phase culls nothing
+        spec.add_numeric(name="max_geom_pairs", data=[max_geom_pairs])
     spec.add_numeric(name="max_contact_points", data=[max_contact_points])
     return spec
 
@@ -540,15 +542,15 @@ class BlindDeafPiano(Env):
     @dataclasses.dataclass(frozen=True)
     class Config:
         episode_length: int = 0          # control steps; 0 = the whole song (158)
-        max_geom_pairs: int = 20         # capsule-box pairs MJX's broad phase keeps
+        max_geom_pairs: int = 0          # capsule-box pairs MJX's broad phase keeps; 0 = all
         max_contact_points: int = 20     # contacts kept (the deepest)
 
     def __init__(self, config: Config):
         song = load_song()
-        for name in ("max_geom_pairs", "max_contact_points"):
+        for name, lowest in (("max_geom_pairs", 0), ("max_contact_points", 1)):
             value = getattr(config, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+            if not isinstance(value, int) or value < lowest:
+                raise ValueError(f"{name} must be an int >= {lowest}, got {value!r}")
         if (not isinstance(config.episode_length, int)
                 or not 0 <= config.episode_length <= song.length):
             raise ValueError(f"episode_length must be an int in [0, {song.length}] (0 = the "
