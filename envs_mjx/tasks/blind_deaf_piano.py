@@ -12,7 +12,9 @@ maximum), ``piano_sustain_state`` (the last sustain command), ``prev_action`` (t
 
 Action (39): the right hand's 19 actuators (17 joint position servos, then the forearm's x and y
 slides), the left hand's 19, then the sustain pedal. Each maps from [-1, 1] to its control range;
-the pedal command maps to [0, 1] and the pedal is down when it is >= 0.5.
+the pedal command maps to [0, 1] and the pedal is down when it is >= 0.5. The zero action
+drives both forearm slides to the middles of their ranges, where the two forearms meet at the
+middle of the simulated keys and touch (forearm term 0).
 
 Reward, on the note-table row t of the observation the action was taken on (RoboPianist's
 terms and coefficients), with tol(x; [lo, hi], m) = 1 inside the bounds, else 0.1^((d/m)²):
