@@ -178,9 +178,12 @@ def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
 # evaluations with their videos (task.render: the hand camera, the track camera, the gibbon's
 # side view) and a checkpoint. 25-step episodes (and a bank of 8 settled hand states) keep
 # evaluation short. visual_pen runs through the same code path as visual_cube (the hand camera
-# in the target stream), so one visual hand task covers it here.
+# in the target stream), so one visual hand task covers it here. The piano keeps MJX's
+# bounding-sphere cull of its 440 fingertip-key pairs at 20: that halves the compiled contact
+# code, and contact fidelity is tests/test_piano.py's concern, not this one's.
 NEW_TASKS = {"visual_cube": ("--task.reset_bank_size=8",),
-             "blind_locomotion": (), "noisy_monkey": ()}
+             "blind_locomotion": (), "noisy_monkey": (),
+             "blind_deaf_piano": ("--task.max_geom_pairs=20",)}
 
 
 @pytest.mark.parametrize("env", sorted(NEW_TASKS))
