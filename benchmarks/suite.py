@@ -147,9 +147,10 @@ BENCHMARKS: tuple[Benchmark, ...] = (
               "headline: scaffolder blind_cube training throughput and cold time to first step",
               ("gpu",), cache="fresh"),
     Benchmark("task_env_counts", "benchmarks.task_env",
-              ("--tasks", "visual_cube,visual_pen,blind_locomotion", "--envs", "256,1024",
-               "--variants", "cameras", *HAND), 240,
-              "visual hand and locomotion env steps/s at 256 and 1024 envs, cameras rendered",
+              ("--tasks", "visual_cube,visual_pen,blind_locomotion,noisy_monkey,blind_deaf_piano",
+               "--envs", "256,1024", "--variants", "cameras", *HAND), 360,
+              "visual hand, locomotion, monkey and piano env steps/s at 256 and 1024 envs, "
+              "cameras rendered where the task has them",
               ("gpu",)),
     Benchmark("pick_small", "benchmarks.throughput", PICK_SMALL, 300,
               "scaffolder small blind_pick at train ratio 512, three cameras", ("gpu",)),

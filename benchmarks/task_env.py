@@ -1,12 +1,14 @@
-"""Env steps per second of the MJX tasks with cameras, under random actions.
+"""Env steps per second of the MJX tasks, under random actions.
 
     python -m benchmarks.task_env --out DIR [--tasks blind_pick,visual_cube,...]
         [--envs 256,1024] [--variants cameras,physics] [--steps 50] [--repeats 2]
 
 Tasks: the arm tasks (blind_pick, wrist_pick_place, occluded_pick_place), the visual hand tasks
-(visual_cube, visual_pen: 20 physics steps, the 64x64 hand camera in the target stream) and
-blind_locomotion (5 physics steps, the 64x64 tracking camera). ``blind_cube`` has its own
-script, ``benchmarks.hand_env``, which also measures its touch variants.
+(visual_cube, visual_pen: 20 physics steps, the 64x64 hand camera in the target stream),
+blind_locomotion (5 physics steps, the 64x64 tracking camera), and the two tasks without
+cameras, noisy_monkey (8 physics steps, the PD controller on each) and blind_deaf_piano (10
+physics steps, fingertip-key contacts). ``blind_cube`` has its own script,
+``benchmarks.hand_env``, which also measures its touch variants.
 
 For every (task, env count, variant) it builds the task through the training wrappers (episode
 statistics, delayed auto-reset, vmap), jits one ``lax.scan`` of STEPS env steps with uniform
@@ -14,8 +16,10 @@ random actions drawn inside the scan, runs it once to compile and warm up, then 
 further runs (``block_until_ready``) and reports the fastest. One env step is 20 physics steps for
 the arm and hand tasks (25 Hz control), 5 for blind_locomotion (20 Hz), plus, in the ``cameras``
 variant, every camera of the task (three 32x32 images for blind_pick, three 64x64 for the
-pick-and-place tasks, one 64x64 for the others; auto-resets render their first frame too). The ``physics`` variant is the same env with ``render_cameras=False`` (zero images), which
-splits the step time into physics and rendering. Each result is one JSON line (``"bench":
+pick-and-place tasks, one 64x64 for the others; auto-resets render their first frame too).
+The ``physics`` variant is the same env with ``render_cameras=False`` (zero images), which
+splits the step time into physics and rendering; the tasks without cameras have only the
+``physics`` variant. Each result is one JSON line (``"bench":
 "task_env"``), printed and appended to ``DIR/<date>-<card>.jsonl`` (benchmarks.common) as soon
 as it is measured.
 """
@@ -38,20 +42,25 @@ with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints warp import no
 
     from envs_mjx import make
     from envs_mjx.core import wrap_for_training
-    from envs_mjx.tasks import blind_locomotion, gripper, shadow_hand
+    from envs_mjx.tasks import (blind_deaf_piano, blind_locomotion, gripper, noisy_monkey,
+                                shadow_hand)
 
 # task -> physics steps per env step
 PHYSICS_STEPS = {"blind_pick": gripper.SUBSTEPS, "wrist_pick_place": gripper.SUBSTEPS,
                  "occluded_pick_place": gripper.SUBSTEPS, "visual_cube": shadow_hand.SUBSTEPS,
-                 "visual_pen": shadow_hand.SUBSTEPS, "blind_locomotion": blind_locomotion.SUBSTEPS}
+                 "visual_pen": shadow_hand.SUBSTEPS, "blind_locomotion": blind_locomotion.SUBSTEPS,
+                 "noisy_monkey": noisy_monkey.SUBSTEPS,
+                 "blind_deaf_piano": blind_deaf_piano.SUBSTEPS}
 TASKS = tuple(PHYSICS_STEPS)
+WITHOUT_CAMERAS = ("noisy_monkey", "blind_deaf_piano")   # no render_cameras switch to flip
 VARIANTS = ("cameras", "physics")
 
 
 def measure(task: str, variant: str, num_envs: int, steps: int, repeats: int,
             spread: bool = False) -> dict:
     start = time.perf_counter()
-    env = wrap_for_training(make(task, render_cameras=variant == "cameras"), num_envs=num_envs)
+    overrides = {} if task in WITHOUT_CAMERAS else {"render_cameras": variant == "cameras"}
+    env = wrap_for_training(make(task, **overrides), num_envs=num_envs)
     build_s = time.perf_counter() - start
     return {**common.time_random_rollout(env, steps, repeats, spread), "env_build_s": build_s}
 
@@ -96,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
             "git_sha": common.git_sha()}
     for task in tasks:
         for num_envs in env_counts:
-            for variant in variants:
+            # A task without cameras has one variant: its physics.
+            for variant in (["physics"] if task in WITHOUT_CAMERAS else variants):
                 result = measure(task, variant, num_envs, args.steps, args.repeats, args.spread)
                 _emit(path, {**base, "env": task, "num_envs": num_envs,
                              "cameras": variant == "cameras", "reset": args.reset, **result,

@@ -179,8 +179,8 @@ def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
 # side view) and a checkpoint. 25-step episodes (and a bank of 8 settled hand states) keep
 # evaluation short. visual_pen runs through the same code path as visual_cube (the hand camera
 # in the target stream), so one visual hand task covers it here. The piano keeps MJX's
-# bounding-sphere cull of its 440 fingertip-key pairs at 20: that halves the compiled contact
-# code, and contact fidelity is tests/test_piano.py's concern, not this one's.
+# bounding-sphere cull of its 440 fingertip-key pairs at 20, which keeps the CPU compile
+# short (about 3 minutes with it); contact fidelity is tests/test_piano.py's concern.
 NEW_TASKS = {"visual_cube": ("--task.reset_bank_size=8",),
              "blind_locomotion": (), "noisy_monkey": (),
              "blind_deaf_piano": ("--task.max_geom_pairs=20",)}
