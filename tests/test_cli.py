@@ -181,11 +181,15 @@ def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
 # in the target stream), so one visual hand task covers it here. The piano keeps MJX's
 # bounding-sphere cull of its 440 fingertip-key pairs at 20, which keeps the CPU compile
 # short (about 3 minutes with it); contact fidelity is tests/test_piano.py's concern.
+# Each run compiles a whole agent and task (3-6 minutes and up to 8 GB on two cores, 17
+# worker-minutes for the four), more than the default suite's budget holds, so they are marked
+# slow: README's test command skips them, `pytest -m slow` runs them.
 NEW_TASKS = {"visual_cube": ("--task.reset_bank_size=8",),
              "blind_locomotion": (), "noisy_monkey": (),
              "blind_deaf_piano": ("--task.max_geom_pairs=20",)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env", sorted(NEW_TASKS))
 def test_the_run_command_completes_a_debug_run_of_each_newer_task(env, tmp_path):
     logdir = tmp_path / env
