@@ -16,6 +16,9 @@ from scaffolder_jax import config as config_lib
 # --------------------------------------------------------------------------------------------
 # python -m benchmarks.suite --quick, once for the module
 # --------------------------------------------------------------------------------------------
+# Eleven benchmark subprocesses, each compiling its own programs: about 5 minutes on two cores,
+# more than the default suite's budget holds, so these tests are marked slow (`pytest -m slow
+# tests/test_benchmarks_suite.py` runs them). Run them before spending GPU time on the suite.
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +36,7 @@ def quick(tmp_path_factory):
     return done.returncode, done.stdout + done.stderr, records, out
 
 
+@pytest.mark.slow
 def test_every_quick_benchmark_ran_and_wrote_complete_records(quick):
     code, output, records, _ = quick
     summary = output[output.rindex("| benchmark |"):]
@@ -60,6 +64,7 @@ THROUGHPUT_FIELDS = {"date": str, "card": str, "env": str, "method": str, "size"
                      "compile_cache_hits": int}
 
 
+@pytest.mark.slow
 def test_throughput_record(quick):
     _, output, records, _ = quick
     (record,) = records["throughput"]
@@ -100,6 +105,7 @@ HOST_FIELDS = {"date": str, "card": str, "env": str, "method": str, "size": str,
                "arch": str}
 
 
+@pytest.mark.slow
 def test_host_loop_record_with_the_real_agent(quick):
     (record,) = quick[2]["host_loop"]
     for name, kind in HOST_FIELDS.items():
@@ -118,6 +124,7 @@ def test_host_loop_record_with_the_real_agent(quick):
     assert record["command"].startswith("python -m benchmarks.host_loop --env=blind_nav")
 
 
+@pytest.mark.slow
 def test_rssm_step_records_and_their_floor(quick):
     from benchmarks import rssm_step
 
@@ -163,6 +170,7 @@ def test_rssm_step_records_and_their_floor(quick):
     assert records[0]["obs_step_us"] == records[1]["obs_step_us"]  # one timing per size
 
 
+@pytest.mark.slow
 def test_compile_parts_records_each_part_and_the_whole_phase(quick):
     from benchmarks import compile_parts
 
@@ -198,6 +206,7 @@ def test_compile_parts_records_each_part_and_the_whole_phase(quick):
     assert 1 <= phase["compile_cache_hits"] <= phase["compile_cache_requests"]
 
 
+@pytest.mark.slow
 def test_update_flops_pieces_add_up_and_pi_plus_imagines_like_dreamerv3(quick):
     records = {r["method"]: r for r in quick[2]["update_flops"]}
     for method, record in records.items():
@@ -215,6 +224,7 @@ def test_update_flops_pieces_add_up_and_pi_plus_imagines_like_dreamerv3(quick):
     assert scaffolder["world_models_gflop"] > dreamer["world_models_gflop"]   # two models
 
 
+@pytest.mark.slow
 def test_the_update_profile_names_its_phases(quick):
     (record,) = quick[2]["update_profile"]
     phases = {(row["phase"], row["direction"]) for row in record["phases"]}
@@ -235,6 +245,7 @@ def test_the_update_profile_names_its_phases(quick):
                                            for e in record["sample_events"])
 
 
+@pytest.mark.slow
 def test_agent_update_record(quick):
     (record,) = quick[2]["agent_update"]
     assert (record["env"], record["method"], record["size"], record["seeds"]) == \
@@ -245,6 +256,7 @@ def test_agent_update_record(quick):
     assert record["batch"] == [16, 64]
 
 
+@pytest.mark.slow
 def test_env_and_renderer_records(quick):
     records = quick[2]
     (hand,) = records["hand_env"]

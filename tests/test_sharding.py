@@ -36,6 +36,10 @@ from scaffolder_jax.logger import read_jsonl
 
 TOLERANCE = 2e-6
 
+# The tests reading ``results`` wait on one subprocess that compiles the real agent for 1 and 4
+# devices and the fake agent for a 2 x 2 mesh: about 2 minutes on two cores, so they are marked
+# slow (`pytest -m slow tests/test_sharding.py` runs them). Multi-device training needs them.
+
 
 def subprocess_env(devices: int, **extra) -> dict:
     """This process's environment (conftest's XLA_FLAGS and compile cache included) with
@@ -80,6 +84,7 @@ def one_seed_per_device(leaf) -> bool:
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_sharded_and_unsharded_runs_give_the_same_metrics_and_state(results):
     arrays, _ = results["agent"]
     compared = pairs(arrays, "one/", "four/")
@@ -93,6 +98,7 @@ def test_sharded_and_unsharded_runs_give_the_same_metrics_and_state(results):
     assert np.abs(params[0] - params[1]).max() > 1e-2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("when", ["initial", "final", "restored", "outputs"])
 def test_every_leaf_is_sharded_one_seed_per_device(results, when):
     arrays, facts = results["agent"]
@@ -108,6 +114,7 @@ def test_every_leaf_is_sharded_one_seed_per_device(results, when):
         assert one_seed_per_device(leaf), (path, leaf["seeds_by_device"])
 
 
+@pytest.mark.slow
 def test_sharded_checkpoint_restores_sharded_and_onto_one_device(results):
     arrays, facts = results["agent"]
     # Restored sharded, then one chunk: exactly the chunk that followed the save.
@@ -121,6 +128,7 @@ def test_sharded_checkpoint_restores_sharded_and_onto_one_device(results):
         np.testing.assert_array_equal(restored, saved, err_msg=key)
 
 
+@pytest.mark.slow
 def test_device_counts_that_do_not_fit_exit_2_naming_the_numbers(results):
     _, facts = results["agent"]
     (three, message3), (eight, message8), (env3, message_env) = facts["bad_devices"]
@@ -135,6 +143,7 @@ def test_device_counts_that_do_not_fit_exit_2_naming_the_numbers(results):
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_env_sharded_training_matches_one_device_exactly(results):
     arrays, facts = results["fake"]
     compared = pairs(arrays, "one/state", "split/state")
@@ -143,6 +152,7 @@ def test_env_sharded_training_matches_one_device_exactly(results):
     assert np.asarray(arrays["one/state.counters['env_steps']"]).tolist() == [facts["budget"]] * 2
 
 
+@pytest.mark.slow
 def test_env_sharding_splits_envs_and_replay_and_replicates_the_agent(results):
     _, facts = results["fake"]
     leaves = facts["split"]
@@ -158,6 +168,7 @@ def test_env_sharding_splits_envs_and_replay_and_replicates_the_agent(results):
     assert any(p.startswith(".replay.steps") for p in leaves) and ".explore" in leaves
 
 
+@pytest.mark.slow
 def test_env_sharded_train_logs_the_reference_records_and_restores_on_another_layout(results):
     arrays, facts = results["fake"]
     logged = read_jsonl(results["out"] / "split" / "metrics.jsonl")
