@@ -146,6 +146,10 @@ def test_wide_block_raises_the_env_count_and_keeps_the_train_ratio():
     assert wide.run.train_ratio == plain.run.train_ratio == 16
 
 
+# About 4 minutes on two cores (the hand, the scaffolder agent and the evaluation videos
+# compile in the subprocess), so it is marked slow like the newer tasks' runs below; the
+# checkpoint of zero-size arrays it relies on is unit-tested in tests/test_checkpoint.py.
+@pytest.mark.slow
 def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
     """``python -m experiments.run --env=blind_cube`` at debug size: the MJX Shadow Hand through
     prefill, one chunk of scaffolder updates, two evaluations with their videos, and a
