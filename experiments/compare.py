@@ -31,13 +31,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import shlex
+import signal
 import statistics
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Callable
+from typing import Protocol
 
 import yaml
 
@@ -266,6 +271,22 @@ def write_summary(runs: list[Run], env: str, command: str, out: pathlib.Path) ->
 # Running the methods
 # --------------------------------------------------------------------------------------------
 
+# How a stopped child ends: experiments.run writes a checkpoint and exits 128 + the signal.
+STOPPED_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM)
+POLL_S = 0.5
+
+
+class Process(Protocol):
+    """What the scheduler needs of a started run (``subprocess.Popen`` has it)."""
+
+    def poll(self) -> int | None: ...
+    def wait(self) -> int: ...
+    def send_signal(self, signum: int) -> None: ...
+    def kill(self) -> None: ...
+
+
+Launcher = Callable[[str, list[str], dict[str, str]], Process]
+
 
 def child_command(env: str, method: str, seeds: str, logdir: pathlib.Path, steps: str | None,
                   passthrough: list[str]) -> list[str]:
@@ -276,15 +297,166 @@ def child_command(env: str, method: str, seeds: str, logdir: pathlib.Path, steps
     return command + list(passthrough)
 
 
+def child_environment(concurrent_runs: int) -> dict[str, str]:
+    """Variables a run gets on top of ours. Runs sharing one accelerator must not each take
+    JAX's default 75% of its memory up front: each gets an equal share of 90% unless the
+    user set the share."""
+    extra = {"PYTHONUNBUFFERED": "1"}  # progress lines arrive as they are printed
+    if concurrent_runs > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in os.environ:
+        extra["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / concurrent_runs:.3f}"
+    return extra
+
+
+_print_lock = threading.Lock()
+
+
+def _stream(method: str, lines) -> None:
+    for line in lines:
+        with _print_lock:
+            print(f"[{method}] {line.rstrip()}", flush=True)
+
+
+def start_method(method: str, command: list[str], extra_env: dict[str, str]) -> Process:
+    """Start one method's training command; a thread streams its output prefixed with
+    ``[method]``. The returned process's ``wait`` also waits for the last line."""
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True, bufsize=1, env={**os.environ, **extra_env})
+    thread = threading.Thread(target=_stream, args=(method, process.stdout), daemon=True)
+    thread.start()
+    wait = process.wait
+
+    def wait_for_output(*args, **kwargs):
+        code = wait(*args, **kwargs)
+        thread.join()
+        return code
+
+    process.wait = wait_for_output
+    return process
+
+
 def run_method(method: str, command: list[str]) -> int:
     """Run one method's training command, streaming its output; its exit code."""
-    # Unbuffered, so progress lines arrive as they are printed and not at exit.
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                          bufsize=1, env=env) as process:
-        for line in process.stdout:
-            print(f"[{method}] {line.rstrip()}", flush=True)
-    return process.returncode
+    return start_method(method, command, child_environment(1)).wait()
+
+
+@dataclasses.dataclass
+class Schedule:
+    """How the methods' runs share the machine and the clock."""
+
+    parallel: int                  # runs at a time (1: one after the other)
+    deadline: float | None         # time.monotonic() at which every run is stopped
+    grace_s: float                 # after the stop signal, before a run is killed
+    summary_every_s: float         # between summaries written while runs train
+    write_summary: Callable[[], None]
+
+
+@dataclasses.dataclass
+class Outcome:
+    codes: dict[str, int]          # method -> exit code, for the runs that started
+    stopped: list[str]             # stopped by the wall-clock budget (resumable)
+    skipped: list[str]             # never started: the budget ran out first
+    usage_error: str | None = None  # the method whose run rejected its arguments
+
+
+class _Scheduler:
+    """The state of :func:`run_methods`: runs waiting, runs live, and when they are stopped."""
+
+    def __init__(self, jobs: list[tuple[str, list[str]]], schedule: Schedule, launch: Launcher):
+        self.jobs, self.schedule, self.launch = jobs, schedule, launch
+        self.pending, self.live = list(jobs), {}
+        self.outcome = Outcome(codes={}, stopped=[], skipped=[])
+        self.extra_env = child_environment(min(schedule.parallel, len(jobs)))
+        self.kill_at: float | None = None
+        self.next_summary = time.monotonic() + schedule.summary_every_s
+        self.terminated = threading.Event()   # SIGTERM reached this command
+
+    def stop_all(self, now: float) -> None:
+        self.kill_at = now + self.schedule.grace_s
+        self.outcome.skipped.extend(method for method, _ in self.pending)
+        self.pending.clear()
+        for method, process in self.live.items():
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+                self.outcome.stopped.append(method)
+
+    def step(self) -> None:
+        now = time.monotonic()
+        deadline = self.schedule.deadline
+        if self.kill_at is None and ((deadline is not None and now >= deadline)
+                                     or self.terminated.is_set()):
+            reason = ("terminated" if self.terminated.is_set()
+                      else "the wall-clock budget is spent")
+            print(f"== {reason}: stopping every run (each writes a checkpoint; rerun the same "
+                  f"command to resume)", flush=True)
+            self.stop_all(now)
+        while self.pending and len(self.live) < self.schedule.parallel:
+            method, command = self.pending.pop(0)
+            print(f"== method {len(self.jobs) - len(self.pending)}/{len(self.jobs)}: {method} "
+                  f"-> {_logdir_of(command)}", flush=True)
+            self.live[method] = self.launch(method, command, self.extra_env)
+        for method, process in list(self.live.items()):
+            if process.poll() is None:
+                continue
+            code = self.outcome.codes[method] = process.wait()
+            del self.live[method]
+            if code == 2 and self.outcome.usage_error is None:
+                self.outcome.usage_error = method
+                if self.kill_at is None:
+                    self.stop_all(now)
+        if self.kill_at is not None and now >= self.kill_at:
+            for process in self.live.values():
+                process.kill()
+        if self.live and now >= self.next_summary:
+            self.schedule.write_summary()
+            self.next_summary = now + self.schedule.summary_every_s
+        if self.live:
+            time.sleep(POLL_S)
+
+    def wait_for_live(self) -> None:
+        """After Ctrl-C, which reached the runs too (one process group): they are writing
+        their checkpoints, so wait for them; a second Ctrl-C ends this command at once."""
+        print("== interrupted: waiting for the runs to write their checkpoints", flush=True)
+        self.outcome.skipped.extend(method for method, _ in self.pending)
+        self.pending.clear()
+        for method, process in list(self.live.items()):
+            self.outcome.codes[method] = process.wait()
+            self.outcome.stopped.append(method)
+            del self.live[method]
+
+
+def run_methods(jobs: list[tuple[str, list[str]]], schedule: Schedule,
+                launch: Launcher = start_method) -> Outcome:
+    """Run ``jobs`` (method, command), ``schedule.parallel`` at a time, until each has ended.
+
+    At the deadline (or on SIGTERM) every live run gets SIGTERM: it finishes its chunk,
+    writes a checkpoint and exits 143, so rerunning the command resumes it; it is killed
+    ``grace_s`` later if it is still there, and jobs not yet started are skipped. A run that
+    rejects its arguments (exit 2) stops the others the same way. Summaries are written every
+    ``summary_every_s`` while runs train, so a machine that goes away still leaves curves up
+    to the last evaluation."""
+    scheduler = _Scheduler(jobs, schedule, launch)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    if in_main_thread:
+        previous = signal.signal(signal.SIGTERM, lambda *_: scheduler.terminated.set())
+    try:
+        while scheduler.pending or scheduler.live:
+            try:
+                scheduler.step()
+            except KeyboardInterrupt:
+                scheduler.wait_for_live()
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
+    outcome = scheduler.outcome
+    # a run that ended on its own before the signal reached it was not stopped
+    outcome.stopped = [method for method in outcome.stopped
+                       if outcome.codes.get(method) in STOPPED_CODES
+                       or outcome.codes.get(method, 0) < 0]
+    return outcome
+
+
+def _logdir_of(command: list[str]) -> str:
+    return next(a.split("=", 1)[1] for a in command if a.startswith("--logdir="))
 
 
 # --------------------------------------------------------------------------------------------
@@ -312,6 +484,18 @@ def build_parser() -> argparse.ArgumentParser:
                         help="output folder (default experiments/results/<env>)")
     parser.add_argument("--plot_only", action="store_true",
                         help="train nothing; summarise the runs under <out>/runs")
+    parser.add_argument("--concurrent", action="store_true",
+                        help="train every method at once, as parallel processes on the same "
+                             "machine (each with an equal share of the accelerator's memory)")
+    parser.add_argument("--wall_budget", type=float, default=0.0,
+                        help="seconds from the start after which every run is stopped with a "
+                             "checkpoint and the summary written (0: no limit); rerunning the "
+                             "command resumes")
+    parser.add_argument("--grace", type=float, default=300.0,
+                        help="seconds a stopped run gets to write its checkpoint before it is "
+                             "killed")
+    parser.add_argument("--summary_every", type=float, default=120.0,
+                        help="seconds between the curves and summaries written while runs train")
     return parser
 
 
@@ -339,44 +523,64 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
         if item.split("=")[0] in RESERVED:
             raise UsageError(f"{item.split('=')[0]}: set by this command for each method "
                              f"(use --out for the output folder)")
+    for name in ("wall_budget", "grace", "summary_every"):
+        value = getattr(args, name)
+        if not math.isfinite(value) or value < 0 or (name == "summary_every" and value == 0):
+            valid = "a number of seconds > 0" if name == "summary_every" else \
+                "a number of seconds >= 0"
+            raise UsageError(f"--{name}={value:g}: must be {valid}")
     args.out = args.out or pathlib.Path("experiments/results") / args.env
     return args, passthrough
 
 
-def main(argv: list[str] | None = None,
-         runner: Callable[[str, list[str]], int] = run_method) -> int:
+def main(argv: list[str] | None = None, launch: Launcher = start_method) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    started = time.monotonic()
     try:
         args, passthrough = parse(argv)
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     runs_dir = args.out / "runs"
-    failed: list[tuple[str, int]] = []
-    if not args.plot_only:
-        for index, method in enumerate(args.methods, 1):
-            logdir = runs_dir / method
-            print(f"== method {index}/{len(args.methods)}: {method} -> {logdir}", flush=True)
-            code = runner(method, child_command(args.env, method, args.seeds, logdir,
-                                                args.steps, passthrough))
-            if code == 2:
-                print(f"error: experiments.run rejected the arguments for {method} (exit code "
-                      f"2; its message is above)", file=sys.stderr)
-                return 2
-            if code != 0:
-                print(f"== {method} failed with exit code {code}; going on with the others",
-                      flush=True)
-                failed.append((method, code))
-    runs = read_runs(runs_dir)
-    if args.plot_only and args.methods:
-        runs = [run for run in runs if run.name in args.methods]
-    other_env = [run.name for run in runs if run.config.get("env", args.env) != args.env]
-    if other_env:
-        print(f"note: left out runs of another env than {args.env}: {', '.join(other_env)}")
+    command = shlex.join(["python", "-m", "experiments.compare", *argv])
+
+    def summarise_runs(final: bool) -> list[Run]:
+        runs = read_runs(runs_dir)
+        if args.plot_only and args.methods:
+            runs = [run for run in runs if run.name in args.methods]
+        other_env = [run.name for run in runs if run.config.get("env", args.env) != args.env]
+        if other_env and final:
+            print(f"note: left out runs of another env than {args.env}: {', '.join(other_env)}")
         runs = [run for run in runs if run.name not in other_env]
+        if runs:
+            write_summary(runs, args.env, command, args.out)
+        return runs
+
+    outcome = Outcome(codes={}, stopped=[], skipped=[])
+    if not args.plot_only:
+        jobs = [(method, child_command(args.env, method, args.seeds, runs_dir / method,
+                                       args.steps, passthrough)) for method in args.methods]
+        schedule = Schedule(parallel=len(jobs) if args.concurrent else 1,
+                            deadline=started + args.wall_budget if args.wall_budget else None,
+                            grace_s=args.grace, summary_every_s=args.summary_every,
+                            write_summary=lambda: summarise_runs(final=False))
+        outcome = run_methods(jobs, schedule, launch)
+        if outcome.usage_error is not None:
+            print(f"error: experiments.run rejected the arguments for {outcome.usage_error} "
+                  f"(exit code 2; its message is above)", file=sys.stderr)
+            return 2
+    failed = [(method, code) for method, code in outcome.codes.items()
+              if code != 0 and method not in outcome.stopped]
+    for method, code in failed:
+        print(f"== {method} failed with exit code {code}", flush=True)
+    if outcome.stopped or outcome.skipped:
+        stopped = ", ".join(outcome.stopped) or "none"
+        skipped = ", ".join(outcome.skipped) or "none"
+        print(f"== stopped at the wall-clock budget: {stopped}; not started: {skipped}. The "
+              f"summary covers what was evaluated; rerun the same command to resume.",
+              flush=True)
+    runs = summarise_runs(final=True)
     if runs:
-        command = shlex.join(["python", "-m", "experiments.compare", *argv])
-        write_summary(runs, args.env, command, args.out)
         print(f"== wrote {args.out / 'curves.png'}, {args.out / 'summary.json'}, "
               f"{args.out / 'summary.md'}\n")
         print((args.out / "summary.md").read_text(), flush=True)

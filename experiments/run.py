@@ -41,8 +41,8 @@ from scaffolder_jax import checkpoint as checkpoint_lib
 from scaffolder_jax import config as agent_config_lib
 from scaffolder_jax.loop import RunConfig
 
-# Named config blocks: top-level keys ("size", "method") and dotted overrides (values as text or
-# typed). ``debug`` makes everything tiny, for CPU smoke runs.
+# Named config blocks: top-level keys ("size", "method") and dotted overrides (values as text,
+# typed, or a function of the env name). ``debug`` makes everything tiny, for CPU smoke runs.
 BLOCKS: dict[str, dict[str, Any]] = {
     "debug": {
         "size": "debug",
@@ -52,12 +52,11 @@ BLOCKS: dict[str, dict[str, Any]] = {
         "agent.batch_size": 4, "agent.batch_length": 8, "agent.imag_horizon": 4,
         "agent.precision": "float32",
     },
-    # Many parallel envs at the same train ratio: fewer sequential env steps per update. The
-    # paper's 4 envs leave the MJX tasks bound by env latency on a GPU (each batched step is 20
-    # sequential physics substeps; an H100 ran the hand at 1024 envs in 126 ms a batched step,
-    # 8,124 env steps/s), so such a run may be no faster than the paper's 4 CPU envs. The gain
-    # of this block on a GPU is not measured yet.
+    # Many parallel envs at the same train ratio: fewer sequential env steps per update (the
+    # MJX tasks' default for a train ratio of 16).
     "wide": {"run.num_envs": 256},
+    # The paper's data collection: 4 envs (noisy_monkey: 1).
+    "paper_envs": {"run.num_envs": lambda env: agent_config_lib.TASK_SETTINGS[env].paper_num_envs},
 }
 # What a block sets for the model-free methods (AAC, RMA+) in place of its agent.* keys (their
 # run.* keys apply as they are, then these).
@@ -244,7 +243,8 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
     model_free = method in agent_config_lib.MODEL_FREE_METHODS
     for name in args.configs:
         # A model-free method has no Dreamer agent settings: its block says its own.
-        overrides += [(key, value) for key, value in BLOCKS[name].items()
+        overrides += [(key, value(args.env) if callable(value) else value)
+                      for key, value in BLOCKS[name].items()
                       if key not in top and not (model_free and key.startswith("agent."))]
         if model_free:
             overrides += list(MODEL_FREE_BLOCKS.get(name, {}).items())

@@ -340,7 +340,13 @@ class TaskSettings:
     replay_size: int = 1_000_000
     eval_every: int = 15_000
     eval_episodes: int = 15
+    # Parallel envs per seed. The paper collects with ``paper_num_envs``; on an accelerator an
+    # MJX task then waits on env latency (every batched step is 20 sequential physics
+    # substeps, whatever the batch), so those tasks default to many envs at the same train
+    # ratio: the updates per env step are unchanged, only fewer sequential env steps run per
+    # update. ``--configs=paper_envs`` restores the paper's count.
     num_envs: int = 4
+    paper_num_envs: int = 4
     expl_until: int = 0
     batch_size: int = 16
     batch_length: int = 64
@@ -353,18 +359,26 @@ class TaskSettings:
         return min(self.replay_size, self.budget)
 
 
+# MJX tasks: many envs for a train ratio of 16 (one update every 64 env steps), fewer for 512
+# (one every 2), so that stepping the env is a small share of each update's time.
+WIDE_ENVS = {16: 256, 512: 64}
+
+
+def _mjx(size: str, train_ratio: int, budget: int, **settings) -> TaskSettings:
+    return TaskSettings(size, train_ratio, budget, num_envs=WIDE_ENVS[train_ratio], **settings)
+
+
 TASK_SETTINGS: dict[str, TaskSettings] = {
-    "blind_pick": TaskSettings("small", 512, 500_000),
-    "blind_locomotion": TaskSettings("small", 512, 500_000),
-    "blind_deaf_piano": TaskSettings("large", 512, 500_000, horizon=6),
-    "blind_pen": TaskSettings("large", 16, 5_000_000),
-    "blind_cube": TaskSettings("large", 16, 5_000_000),
-    "noisy_monkey": TaskSettings("large", 16, 5_000_000, num_envs=1, encoder_mlp_units=256),
-    "wrist_pick_place": TaskSettings("small", 512, 250_000),
-    "occluded_pick_place": TaskSettings("small", 512, 250_000),
-    "visual_pen": TaskSettings("large", 16, 1_000_000, replay_size=500_000,
-                               expl_until=500_000),
-    "visual_cube": TaskSettings("large", 16, 1_000_000, replay_size=500_000),
+    "blind_pick": _mjx("small", 512, 500_000),
+    "blind_locomotion": _mjx("small", 512, 500_000),
+    "blind_deaf_piano": _mjx("large", 512, 500_000, horizon=6),
+    "blind_pen": _mjx("large", 16, 5_000_000),
+    "blind_cube": _mjx("large", 16, 5_000_000),
+    "noisy_monkey": _mjx("large", 16, 5_000_000, paper_num_envs=1, encoder_mlp_units=256),
+    "wrist_pick_place": _mjx("small", 512, 250_000),
+    "occluded_pick_place": _mjx("small", 512, 250_000),
+    "visual_pen": _mjx("large", 16, 1_000_000, replay_size=500_000, expl_until=500_000),
+    "visual_cube": _mjx("large", 16, 1_000_000, replay_size=500_000),
     "blind_nav": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
     "bumps_2d": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
     "car_flag": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),

@@ -16,6 +16,7 @@ SPEC = ObsSpec.from_keys(obs=vector(3, "target"), flag=vector(2, "privileged"),
 TASK_IDS = ("blind_pick blind_locomotion blind_deaf_piano blind_pen blind_cube noisy_monkey "
             "wrist_pick_place occluded_pick_place visual_pen visual_cube blind_nav bumps_2d "
             "car_flag").split()
+SMALL_TASKS = ("blind_nav", "bumps_2d", "car_flag")
 PROBE_IDS = ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue")
 
 
@@ -24,7 +25,13 @@ def test_task_settings_cover_every_task_with_the_spec_values():
     for task in TASK_IDS:
         s = TASK_SETTINGS[task]
         assert (s.batch_size, s.batch_length, s.imag_horizon, s.eval_episodes) == (16, 64, 15, 15)
-        assert s.num_envs == (1 if task == "noisy_monkey" else 4)
+        assert s.paper_num_envs == (1 if task == "noisy_monkey" else 4)
+    # The MJX tasks collect with many envs at the paper's train ratio; the small tasks as in
+    # the paper.
+    for task in TASK_IDS:
+        s = TASK_SETTINGS[task]
+        wide = {16: 256, 512: 64}[s.train_ratio] if task not in SMALL_TASKS else s.paper_num_envs
+        assert s.num_envs == wide, task
     assert TASK_SETTINGS["blind_deaf_piano"].horizon == 6
     assert TASK_SETTINGS["visual_pen"].expl_until == 500_000
     assert TASK_SETTINGS["visual_cube"].replay_size == 500_000

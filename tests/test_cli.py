@@ -137,13 +137,18 @@ def test_compile_cache_directory_choice(tmp_path):
     assert compile_cache_dir(None, {**root, "JAX_COMPILATION_CACHE_DIR": "/x"}, None) is None
 
 
-def test_wide_block_raises_the_env_count_and_keeps_the_train_ratio():
+def test_mjx_tasks_collect_wide_and_paper_envs_restores_the_papers_count():
     from experiments.run import parse_args
 
-    plain = parse_args(["--env=blind_cube"])
-    wide = parse_args(["--env=blind_cube", "--configs=wide"])
-    assert (plain.run.num_envs, wide.run.num_envs) == (4, 256)
-    assert wide.run.train_ratio == plain.run.train_ratio == 16
+    default = parse_args(["--env=blind_cube"])
+    paper = parse_args(["--env=blind_cube", "--configs=paper_envs"])
+    assert (default.run.num_envs, paper.run.num_envs) == (256, 4)
+    assert default.run.train_ratio == paper.run.train_ratio == 16
+    assert parse_args(["--env=noisy_monkey", "--configs=paper_envs"]).run.num_envs == 1
+    assert parse_args(["--env=blind_pick"]).run.num_envs == 64
+    # a later flag still wins over the block
+    assert parse_args(["--env=blind_cube", "--configs=paper_envs",
+                       "--run.num_envs=16"]).run.num_envs == 16
 
 
 # About 4 minutes on two cores (the hand, the scaffolder agent and the evaluation videos

@@ -3,6 +3,7 @@
 import json
 import math
 import pathlib
+import signal
 import sys
 
 import pytest
@@ -167,7 +168,7 @@ def test_plot_only_without_runs_exits_2(tmp_path, capsys):
 ])
 def test_bad_input_exits_2_with_one_line_naming_the_valid_values(argv, names, tmp_path, capsys):
     calls = []
-    code = compare.main(argv + [f"--out={tmp_path}"], runner=lambda *a: calls.append(a) or 0)
+    code = compare.main(argv + [f"--out={tmp_path}"], launch=lambda *a: calls.append(a) or 0)
     err = capsys.readouterr().err
     assert code == 2 and not calls
     assert err.startswith("error: ") and err.count("\n") == 1
@@ -175,15 +176,34 @@ def test_bad_input_exits_2_with_one_line_naming_the_valid_values(argv, names, tm
         assert name in err
 
 
-def _fake_runner(calls, fail=(), codes=None):
-    def runner(method, command):
+class _FinishedProcess:
+    """A run that has already ended with ``code`` (the launcher did its work)."""
+
+    def __init__(self, code: int):
+        self.code, self.signals = code, []
+
+    def poll(self):
+        return self.code
+
+    def wait(self):
+        return self.code
+
+    def send_signal(self, signum):
+        self.signals.append(signum)
+
+    def kill(self):
+        self.signals.append("kill")
+
+
+def _fake_launcher(calls, fail=(), codes=None):
+    def launch(method, command, extra_env):
         calls.append((method, command))
         if method in fail:
-            return (codes or {}).get(method, 1)
+            return _FinishedProcess((codes or {}).get(method, 1))
         logdir = next(a.split("=", 1)[1] for a in command if a.startswith("--logdir="))
         _write_run(logdir, method, SCORES[method])
-        return 0
-    return runner
+        return _FinishedProcess(0)
+    return launch
 
 
 def test_main_runs_each_method_with_its_logdir_and_the_passthrough(tmp_path, capsys):
@@ -192,7 +212,7 @@ def test_main_runs_each_method_with_its_logdir_and_the_passthrough(tmp_path, cap
                    "--eval_every=500", "--compile_cache=none"]
     code = compare.main(["--env=blind_nav", "--methods=scaffolder,dreamerv3,dreamerv3_privileged",
                          "--seeds=3", "--steps", "2000", f"--out={tmp_path}", *passthrough],
-                        runner=_fake_runner(calls, fail=("dreamerv3_privileged",)))
+                        launch=_fake_launcher(calls, fail=("dreamerv3_privileged",)))
     assert code == 1
     assert [method for method, _ in calls] == ["scaffolder", "dreamerv3", "dreamerv3_privileged"]
     for method, command in calls:
@@ -212,9 +232,9 @@ def test_main_runs_each_method_with_its_logdir_and_the_passthrough(tmp_path, cap
 
 def test_a_usage_error_of_a_run_stops_at_once_with_2(tmp_path, capsys):
     calls = []
-    runner = _fake_runner(calls, fail=("scaffolder",), codes={"scaffolder": 2})
+    launch = _fake_launcher(calls, fail=("scaffolder",), codes={"scaffolder": 2})
     assert compare.main(["--env=blind_nav", "--methods=scaffolder,dreamerv3", "--seeds=3",
-                         f"--out={tmp_path}"], runner=runner) == 2
+                         f"--out={tmp_path}"], launch=launch) == 2
     assert [method for method, _ in calls] == ["scaffolder"]
     assert "scaffolder" in capsys.readouterr().err
     assert not (tmp_path / "summary.json").exists()
@@ -225,3 +245,91 @@ def test_run_method_streams_prefixed_lines_and_returns_the_exit_code(capsys):
     assert compare.run_method("scaffolder", [sys.executable, "-c", script]) == 3
     out = capsys.readouterr().out.splitlines()
     assert out == ["[scaffolder] step 1", "[scaffolder] to stderr"]
+
+
+class _LiveProcess:
+    """A run that trains until a signal: SIGTERM ends it with 143 (its checkpoint written),
+    unless it ignores SIGTERM; kill ends it with -9."""
+
+    def __init__(self, ignores_sigterm=False):
+        self.code, self.signals, self.ignores_sigterm = None, [], ignores_sigterm
+
+    def poll(self):
+        return self.code
+
+    def wait(self):
+        assert self.code is not None, "waited for a live run"
+        return self.code
+
+    def send_signal(self, signum):
+        self.signals.append(signum)
+        if not self.ignores_sigterm:
+            self.code = 143
+
+    def kill(self):
+        self.signals.append("kill")
+        self.code = -9
+
+
+def _live_launcher(calls, processes, ignoring=()):
+    def launch(method, command, extra_env):
+        logdir = next(a.split("=", 1)[1] for a in command if a.startswith("--logdir="))
+        _write_run(logdir, method, SCORES[method])   # evaluations so far
+        calls.append((method, extra_env, [m for m, p in processes.items() if p.code is None]))
+        processes[method] = _LiveProcess(ignores_sigterm=method in ignoring)
+        return processes[method]
+    return launch
+
+
+@pytest.fixture
+def fast_polling(monkeypatch):
+    monkeypatch.setattr(compare, "POLL_S", 0.01)
+
+
+def test_concurrent_runs_start_together_and_stop_at_the_wall_budget(tmp_path, capsys,
+                                                                      fast_polling):
+    calls, processes = [], {}
+    code = compare.main(["--env=blind_nav", "--methods=scaffolder,dreamerv3,dreamerv3_privileged",
+                         "--seeds=3", f"--out={tmp_path}", "--concurrent", "--wall_budget=0.3",
+                         "--summary_every=0.05"], launch=_live_launcher(calls, processes))
+    assert code == 0
+    # all three were started before any ended, each told to take a third of 90% of the memory
+    assert [live for _, _, live in calls] == [[], ["scaffolder"], ["scaffolder", "dreamerv3"]]
+    assert all(env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.300" for _, env, _ in calls)
+    assert all(p.signals == [signal.SIGTERM] for p in processes.values())
+    out = capsys.readouterr().out
+    assert "stopped at the wall-clock budget: scaffolder, dreamerv3, dreamerv3_privileged" in out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert list(summary["methods"]) == ["scaffolder", "dreamerv3", "dreamerv3_privileged"]
+
+
+def test_a_run_that_ignores_the_stop_is_killed_after_the_grace(tmp_path, capsys, fast_polling):
+    calls, processes = [], {}
+    code = compare.main(["--env=blind_nav", "--methods=scaffolder,dreamerv3", "--seeds=1",
+                         f"--out={tmp_path}", "--concurrent", "--wall_budget=0.1",
+                         "--grace=0.2"],
+                        launch=_live_launcher(calls, processes, ignoring=("dreamerv3",)))
+    assert code == 0
+    assert processes["scaffolder"].signals == [signal.SIGTERM]
+    assert processes["dreamerv3"].signals[0] == signal.SIGTERM
+    assert processes["dreamerv3"].signals[-1] == "kill"
+
+
+def test_one_after_the_other_the_budget_skips_the_methods_not_started(tmp_path, capsys,
+                                                                       fast_polling):
+    calls, processes = [], {}
+    code = compare.main(["--env=blind_nav", "--methods=scaffolder,dreamerv3", "--seeds=1",
+                         f"--out={tmp_path}", "--wall_budget=0.2"],
+                        launch=_live_launcher(calls, processes))
+    assert code == 0
+    assert [method for method, _, _ in calls] == ["scaffolder"]
+    assert "XLA_PYTHON_CLIENT_MEM_FRACTION" not in calls[0][1]
+    assert "not started: dreamerv3" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flag", ["--wall_budget=-1", "--grace=nan", "--summary_every=0"])
+def test_bad_budget_flags_exit_2(flag, tmp_path, capsys):
+    assert compare.main(["--env=blind_nav", "--methods=scaffolder", "--seeds=1",
+                         f"--out={tmp_path}", flag], launch=lambda *a: 0) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {flag.split('=')[0]}") and err.count("\n") == 1
