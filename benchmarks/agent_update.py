@@ -2,7 +2,7 @@
 
     python -m benchmarks.agent_update --out DIR [--env=blind_pick] \
         [--method=scaffolder,dreamerv3] [--size=small] [--seeds=1] [--iters=20] \
-        [--precision=bfloat16]
+        [--precision=bfloat16] [--agent.<field>=<value> ...]
 
 Per configuration: ``compile_s`` (lowering + compilation of the jitted, vmapped update),
 ``update_ms`` (median wall time of one update over ``--iters`` calls, each ending in
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import statistics
 import time
 
@@ -27,7 +28,8 @@ from benchmarks import common
 from envs_mjx import registry
 from experiments.run import UsageError, apply_dotted
 from scaffolder_jax.agent import Agent
-from scaffolder_jax.config import AgentConfig, TASK_SETTINGS, apply_overrides, make_agent_config
+from scaffolder_jax.config import (AgentConfig, TASK_SETTINGS, apply_overrides, make_agent_config,
+                                   resolve_unroll)
 
 COLUMNS = ["env", "method", "size", "seeds", "precision", "compile_s", "update_ms",
            "updates_per_s", "act_ms", "peak_mem_gb"]
@@ -91,9 +93,9 @@ def compiled_update(env_name, method, size, seeds, precision, overrides=()):
     return env, config, agent, update, (states, batch, keys, env_steps), compile_s
 
 
-def measure(env_name, method, size, seeds, precision, iters):
+def measure(env_name, method, size, seeds, precision, iters, overrides=()):
     env, config, agent, update, (states, batch, keys, env_steps), compile_s = compiled_update(
-        env_name, method, size, seeds, precision)
+        env_name, method, size, seeds, precision, overrides)
     rng = np.random.default_rng(1)
 
     def run(states):
@@ -119,12 +121,15 @@ def measure(env_name, method, size, seeds, precision, iters):
     act_s, _ = timed(act, states, carry, obs, first, keys, policy, iters=iters)
     return {"env": env_name, "method": method, "size": config.size, "seeds": seeds,
             "precision": precision, "compile_s": compile_s, "update_ms": 1e3 * update_s,
-            "updates_per_s": 1.0 / update_s, "act_ms": 1e3 * act_s,
+            "updates_per_s": 1.0 / update_s, "act_ms": 1e3 * act_s, "act_envs": num_envs,
+            "overrides": [f"--{key}={value}" for key, value in overrides],
+            "unroll": [resolve_unroll(config.rssm.unroll), resolve_unroll(config.imag_unroll)],
             "peak_mem_gb": common.peak_memory_gb(), "batch": [config.batch_size,
                                                               config.batch_length],
             "imag_horizon": config.imag_horizon, "device": jax.devices()[0].device_kind,
             "date": common.utc_date(), "card": common.card_name(), "bench": "agent_update",
-            "git_sha": common.git_sha(), "command": common.command_line()}
+            "git_sha": common.git_sha(), "command": common.command_line(),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 def main(argv=None):
@@ -137,12 +142,14 @@ def main(argv=None):
     parser.add_argument("--seeds", default="1", help="comma list")
     parser.add_argument("--precision", default="bfloat16")
     parser.add_argument("--iters", type=int, default=20)
-    args = parser.parse_args(argv)
+    args, extra = common.parse_with_dotted(parser, argv)
+    overrides = [tuple(e[2:].split("=", 1)) for e in extra]
     records = []
     for method in args.method.split(","):
         for size in (args.size.split(",") if args.size else [None]):
             for seeds in (int(s) for s in args.seeds.split(",")):
-                record = measure(args.env, method, size, seeds, args.precision, args.iters)
+                record = measure(args.env, method, size, seeds, args.precision, args.iters,
+                                 overrides)
                 common.append_record(record, common.results_path(args.out))
                 records.append(record)
                 print(common.markdown_table([record], COLUMNS), flush=True)

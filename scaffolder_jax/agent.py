@@ -71,7 +71,7 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from envs_mjx.core import ActionSpec, ObsSpec
-from scaffolder_jax import dists, rssm as rssm_lib
+from scaffolder_jax import config as config_lib, dists, rssm as rssm_lib
 from scaffolder_jax.behavior import (FULL_STATE, TARGET_STATE, Actor, Critic, actor_loss, bc_loss,
                                      critic_loss, input_size, lambda_returns, named_state,
                                      slow_update, state_input)
@@ -356,7 +356,8 @@ class Agent:
             cells.append(self.full_wm.cell(model_params["full_wm"]))
         with phase("observe"):
             outs = rssm_lib.observe(cells, embeds, data["prev_action"], data["is_first"],
-                                    noises[:len(cells)], unroll=self.config.rssm.unroll,
+                                    noises[:len(cells)],
+                                    unroll=config_lib.resolve_unroll(self.config.rssm.unroll),
                                     hoist_weight_grads=self.config.rssm.hoist_weight_grads)
         post, prior_logit = outs[0]
         with phase("wm_losses"):

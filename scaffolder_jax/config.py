@@ -37,17 +37,33 @@ def check_ranges(node, rules: dict) -> None:
 
 
 
+AUTO_UNROLL = 0   # an unroll factor chosen by the backend: see resolve_unroll
+GPU_UNROLL = 16   # steps per loop iteration on a GPU (benchmarks/results/LEARNED.md)
+
+
 def validate_unroll(name: str, value) -> None:
-    """A ``lax.scan`` unroll factor: a plain integer >= 1 (1 = one step per loop iteration).
+    """A ``lax.scan`` unroll factor: a plain integer >= 1 (1 = one step per loop iteration), or
+    0 (:data:`AUTO_UNROLL`) for the backend's choice (:func:`resolve_unroll`).
 
     Unrolling changes no result (up to float rounding), only how the sequential scans compile: on
     a GPU every loop iteration costs loop and launch overhead on top of its small kernels, and
     unrolling k steps per iteration cuts the iteration count by k (a remainder is handled) at the
     price of k copies of the loop body to compile.
     """
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"invalid config: {name} must be an integer >= 1 (1 = no unrolling), "
-                         f"got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"invalid config: {name} must be an integer >= 1 (1 = no unrolling) or "
+                         f"0 (the backend's choice), got {value!r}")
+
+
+def resolve_unroll(value: int, backend: str | None = None) -> int:
+    """The unroll factor a scan uses: ``value``, or for 0 :data:`GPU_UNROLL` on a GPU (where
+    the sequential scans are bound by per-iteration overhead) and 1 elsewhere (a CPU gains
+    little and would compile k copies of every loop body)."""
+    if value != AUTO_UNROLL:
+        return value
+    import jax
+
+    return GPU_UNROLL if (backend or jax.default_backend()) == "gpu" else 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +75,9 @@ class RSSMConfig:
     unimix: float = 0.01
     action_clip: float = 1.0
     # Unroll factor of the observe scan over the batch length T (the world-model loss); the
-    # imagination scans over H use AgentConfig.imag_unroll. See validate_unroll.
-    unroll: int = 1
+    # imagination scans over H use AgentConfig.imag_unroll. See validate_unroll (0: the
+    # backend's choice, resolve_unroll).
+    unroll: int = AUTO_UNROLL
     # Take the observe scan's weight gradients out of its backward loop: one matmul per kernel
     # over all T·B rows after the loop instead of T accumulations of every weight inside it
     # (rssm._hoisted_posterior_scan). Same gradients up to float rounding. On CPU it cut the
@@ -419,7 +436,7 @@ class AgentConfig:
     # Unroll factor of the rollout scans over the imagination horizon H: the plain rollout
     # (rssm.imagine) and NLI (imagine.imagine_nested). See validate_unroll. (The lambda returns
     # are always unrolled whole: behavior.actor_loss says why.)
-    imag_unroll: int = 1
+    imag_unroll: int = AUTO_UNROLL
     # π⁻'s NLI and π⁺'s rollout in one scan where both roll the scaffolded WM (scaffolder and
     # the dual presets without BC): each step's scaffolded prior then runs once on both
     # batches stacked (imagine.imagine_nested_and_full). Same values up to float rounding;

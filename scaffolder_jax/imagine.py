@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from scaffolder_jax import dists, rssm as rssm_lib
+from scaffolder_jax import config as config_lib, dists, rssm as rssm_lib
 from scaffolder_jax.behavior import Actor, named_state, trajectory_weights
 from scaffolder_jax.world_model import WorldModel
 
@@ -70,7 +70,7 @@ def imagine(wm: WorldModel, wm_params, actor: Actor, actor_params, start: dict, 
     policy = lambda state, k: act(named_state(state, prefix), k)  # noqa: E731
     states, actions, actor_dist = rssm_lib.imagine(wm.rssm, wm_params["rssm"], start, policy,
                                                    horizon, noise,
-                                                   unroll=wm.config.imag_unroll)
+                                                   unroll=config_lib.resolve_unroll(wm.config.imag_unroll))
     traj, rewards = _plain_trajectory(wm, wm_params, states, actions, start_terminal, prefix,
                                       discount)
     return traj, actor_dist, rewards
@@ -127,7 +127,7 @@ def imagine_nested(target_wm: WorldModel, target_params, full_wm: WorldModel, fu
 
     xs = (noise["full_latent"], noise["post_latent"], noise["action"][1:], embed_override)
     _, rest = jax.lax.scan(step, (start, full_start, action0), xs,
-                           unroll=target_wm.config.imag_unroll)
+                           unroll=config_lib.resolve_unroll(target_wm.config.imag_unroll))
     states, full_states, actions, actor_dist = _stack_first((start, full_start, action0, dist0),
                                                             rest)
     traj, rewards = _nested_trajectory(full_wm, full_params, states, full_states, actions,
@@ -174,7 +174,7 @@ def imagine_nested_and_full(target_wm: WorldModel, target_params, full_wm: World
     xs = (nested_noise["full_latent"], nested_noise["post_latent"], nested_noise["action"][1:],
           full_noise["latent"], full_noise["action"][1:])
     carry = (start, full_start, full_start, action0, full_action0)
-    _, rest = jax.lax.scan(step, carry, xs, unroll=target_wm.config.imag_unroll)
+    _, rest = jax.lax.scan(step, carry, xs, unroll=config_lib.resolve_unroll(target_wm.config.imag_unroll))
     first = (start, full_start, action0, dist0, full_start, full_action0, full_dist0)
     (states, nested_fulls, actions, actor_dist, own_fulls, full_actions,
      full_dist) = _stack_first(first, rest)

@@ -18,7 +18,7 @@ import pytest
 from benchmarks import common, rssm_step
 from envs_mjx.core import ActionSpec, ObsSpec, vector
 from experiments import run as cli
-from scaffolder_jax import behavior, rssm as rssm_lib
+from scaffolder_jax import behavior, config as config_lib, rssm as rssm_lib
 from scaffolder_jax.agent import Agent
 from scaffolder_jax.config import SIZES, apply_overrides, make_agent_config
 from tests.test_agent import SMALL, H, T, random_batch
@@ -211,7 +211,7 @@ def test_update_observe_scan_is_unrolled():
 
 
 @pytest.mark.parametrize("field", ["rssm.unroll", "imag_unroll"])
-@pytest.mark.parametrize("value", [0, -1, 1.5, True, "2"])
+@pytest.mark.parametrize("value", [-1, -16, 1.5, True, "2"])
 def test_bad_unroll_is_rejected_naming_the_field(field, value):
     with pytest.raises(ValueError, match=rf"{field} must be an integer >= 1.*got {value!r}"):
         apply_overrides(make_agent_config("scaffolder", "debug"), {field: value})
@@ -219,7 +219,7 @@ def test_bad_unroll_is_rejected_naming_the_field(field, value):
 
 def test_unroll_defaults_and_good_values():
     config = make_agent_config("dreamerv3", "debug")
-    assert (config.rssm.unroll, config.imag_unroll) == (1, 1)
+    assert (config.rssm.unroll, config.imag_unroll) == (0, 0)  # the backend's choice
     config = apply_overrides(config, {"rssm.unroll": 16, "imag_unroll": 15})
     assert (config.rssm.unroll, config.imag_unroll) == (16, 15)
 
@@ -232,11 +232,22 @@ def test_dotted_overrides_parse_unroll_as_int(capsys):
     with pytest.raises(SystemExit):  # not an integer: the override parser refuses it
         cli.parse_args(base + ["--agent.imag_unroll=1.5"])
     assert "not an integer" in capsys.readouterr().err
-    # An integer < 1 parses, then the config refuses it: a usage error (exit 2) naming the field.
+    # A negative integer parses, then the config refuses it: a usage error (exit 2) naming the
+    # field.
     with pytest.raises(SystemExit) as error:
-        cli.parse_args(base + ["--agent.rssm.unroll=0"])
+        cli.parse_args(base + ["--agent.rssm.unroll=-1"])
     assert error.value.code == 2
     assert "rssm.unroll must be an integer >= 1" in capsys.readouterr().err
+
+
+def test_the_default_unroll_is_the_backends_choice():
+    default = cli.parse_args(["--env=car_flag", "--size=debug", "--method=dreamerv3"]).agent
+    assert default.rssm.unroll == default.imag_unroll == config_lib.AUTO_UNROLL
+    assert config_lib.resolve_unroll(0, backend="gpu") == config_lib.GPU_UNROLL == 16
+    assert config_lib.resolve_unroll(0, backend="cpu") == 1
+    assert config_lib.resolve_unroll(3, backend="gpu") == config_lib.resolve_unroll(3) == 3
+    # on this machine (a CPU) the scans run rolled
+    assert config_lib.resolve_unroll(default.rssm.unroll) == 1
 
 
 # --------------------------------------------------------------------------------------------
