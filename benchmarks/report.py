@@ -64,7 +64,7 @@ SECTIONS: tuple[Section, ...] = (
              "overrides", "lower_only"),
             ("lower_s", "compile_s", "hlo_instructions", "wall_s", "compile_cache_hits")),
     Section("agent_update", "One update and one act step alone (`benchmarks.agent_update`)",
-            ("env", "method", "size", "seeds", "precision"),
+            ("env", "method", "size", "seeds", "precision", "overrides", "xla_flags"),
             ("update_ms", "updates_per_s", "act_ms", "compile_s", "peak_mem_gb")),
     Section("update_flops", "Analytic matmul FLOPs of one update (`benchmarks.update_flops`)",
             ("env", "method", "size"),
