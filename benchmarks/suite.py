@@ -96,6 +96,7 @@ NAV = ("--env=blind_nav", "--method=scaffolder", "--train_ratio=32", "--seeds=1"
 PROFILE_LARGE = ("--env=blind_cube", "--method=scaffolder", "--size=large", "--iters=5")
 PARTS_LARGE = ("--env=blind_cube", "--method=scaffolder", "--size=large", "--train_ratio=16",
                "--num_envs=256", "--parts=env_step,update")
+UPDATE_LARGE = ("--env=blind_cube", "--method=scaffolder", "--size=large", "--iters=20")
 HAND = ("--steps", "25", "--repeats", "2")
 NO_TRITON = (("XLA_FLAGS", "--xla_gpu_enable_triton_gemm=false"),)
 NO_AUTOTUNE = (("XLA_FLAGS", "--xla_gpu_autotune_level=0"),)
@@ -146,6 +147,12 @@ BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("cube_large", "benchmarks.throughput", CUBE_LARGE, 420,
               "headline: scaffolder blind_cube training throughput and cold time to first step",
               ("gpu",), cache="fresh"),
+    Benchmark("update_large", "benchmarks.agent_update", UPDATE_LARGE, 150,
+              "one large scaffolder update alone, the default scans (unrolled on a GPU)",
+              ("gpu",)),
+    Benchmark("update_large_rolled", "benchmarks.agent_update",
+              (*UPDATE_LARGE, "--agent.rssm.unroll=1", "--agent.imag_unroll=1"), 150,
+              "the same with rolled scans: what the GPU unroll default gains", ("gpu",)),
     Benchmark("task_env_counts", "benchmarks.task_env",
               ("--tasks", "visual_cube,visual_pen,blind_locomotion,noisy_monkey,blind_deaf_piano",
                "--envs", "256,1024", "--variants", "cameras", *HAND), 360,
