@@ -7,7 +7,8 @@ For each method in ``--methods`` this runs ``python -m experiments.run --env=ENV
 --seeds=N --logdir=DIR/runs/M [--steps=S] FLAGS ...`` in a subprocess, one method after the
 other, and streams its output prefixed with ``[M]``. Every other flag (``--configs=debug``,
 ``--eval_every=5000``, ``--size=debug``, ``--run.eval_episodes=32``, ``--task.grid_size=5``, ...)
-is passed to each of those runs unchanged. ``DIR`` defaults to ``experiments/results/ENV``.
+is passed to each of those runs unchanged. ``DIR`` defaults to ``logs/compare/ENV``: the
+committed results under ``experiments/results/`` are written only when ``--out`` names them.
 
 Rerunning the same command resumes: each run continues from its newest checkpoint, and a run that
 has finished returns at once. A method whose run fails is reported and the others still run; the
@@ -56,6 +57,9 @@ POLICY = "target"  # the policy a method deploys, so the one compared
 # experiments.run flags that this command sets itself for each method (--env, --seeds and --steps
 # are its own flags, so they never reach the passthrough).
 RESERVED = ("--method", "--logdir")
+# Where a comparison goes unless --out says otherwise: beside the run command's default logdirs,
+# never into the committed results.
+DEFAULT_OUT = pathlib.Path("logs/compare")
 
 
 class UsageError(Exception):
@@ -481,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", help="seeds per method: a count (4) or a list (0,3,7)")
     parser.add_argument("--steps", help="env-step budget of each run (default: the task's)")
     parser.add_argument("--out", type=pathlib.Path,
-                        help="output folder (default experiments/results/<env>)")
+                        help="output folder (default logs/compare/<env>)")
     parser.add_argument("--plot_only", action="store_true",
                         help="train nothing; summarise the runs under <out>/runs")
     parser.add_argument("--concurrent", action="store_true",
@@ -529,7 +533,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
             valid = "a number of seconds > 0" if name == "summary_every" else \
                 "a number of seconds >= 0"
             raise UsageError(f"--{name}={value:g}: must be {valid}")
-    args.out = args.out or pathlib.Path("experiments/results") / args.env
+    args.out = args.out or DEFAULT_OUT / args.env
     return args, passthrough
 
 

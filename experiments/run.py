@@ -322,21 +322,50 @@ def field_default(experiment: Experiment, dotted: str):
     return None
 
 
+LOG_FILES = ("metrics.jsonl", "scores.jsonl")
+
+
+def _config_changes(old: dict, new: dict, experiment: Experiment) -> list[str]:
+    """The flattened keys whose values differ, except ``RESUMABLE_CHANGES``."""
+    return sorted(k for k in set(old) | set(new)
+                  if old.get(k, field_default(experiment, k)) != new.get(k)
+                  and k not in RESUMABLE_CHANGES)
+
+
+def _describe(changed: list[str], old: dict, new: dict) -> str:
+    return "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed[:10])
+
+
 def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
     """A logdir with checkpoints may only be resumed with the same config (up to
-    ``RESUMABLE_CHANGES``)."""
+    ``RESUMABLE_CHANGES``). One with logs but no checkpoint (a run stopped before its first)
+    starts over only with the same config, which writes the same logs again; any other run
+    there would overwrite logs it cannot reproduce, so it is refused."""
     path = logdir / "config.yaml"
-    if not path.exists() or not checkpoint_lib.finished_steps(logdir / "checkpoints"):
-        return  # nothing to resume: a run killed before its first checkpoint starts over
-    old = _flatten(yaml.safe_load(path.read_text()) or {})
     new = _flatten(to_plain(experiment))
-    changed = sorted(k for k in set(old) | set(new)
-                     if old.get(k, field_default(experiment, k)) != new.get(k)
-                     and k not in RESUMABLE_CHANGES)
+    if not checkpoint_lib.finished_steps(logdir / "checkpoints"):
+        logs = [name for name in LOG_FILES
+                if (logdir / name).exists() and (logdir / name).stat().st_size > 0]
+        if not logs:
+            return  # nothing there to lose
+        old = _flatten(yaml.safe_load(path.read_text()) or {}) if path.exists() else None
+        changed = _config_changes(old, new, experiment) if old is not None else None
+        if changed == []:
+            return  # the same run, stopped before its first checkpoint: it starts over
+        reason = ("no config.yaml says which run wrote them" if old is None
+                  else f"they are of a run with another config ({_describe(changed, old, new)})")
+        raise UsageError(f"{logdir} holds logs ({', '.join(logs)}) but no checkpoint to "
+                         f"resume, and {reason}; a run there would overwrite them. Choose "
+                         f"another --logdir, or delete the folder to start over")
+    if not path.exists():
+        raise UsageError(f"{logdir} holds checkpoints but no config.yaml to check them against; "
+                         f"put the run's config.yaml back, or choose another --logdir")
+    old = _flatten(yaml.safe_load(path.read_text()) or {})
+    changed = _config_changes(old, new, experiment)
     if changed:
-        details = "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed[:10])
-        raise UsageError(f"{logdir} holds a run with a different config ({details}); resume "
-                         f"with the original flags or choose another --logdir")
+        raise UsageError(f"{logdir} holds a run with a different config "
+                         f"({_describe(changed, old, new)}); resume with the original flags "
+                         f"or choose another --logdir")
     # The replay holds min(replay_size, steps) steps (docs/algorithm.md §11), so a budget change below the
     # replay size would change the stored arrays' shapes: refuse it with the reason.
     replay_size = new.get("run.replay_size")

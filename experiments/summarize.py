@@ -50,18 +50,26 @@ def is_run(folder: pathlib.Path) -> bool:
     return any((folder / name).is_file() for name in ("config.yaml", "scores.jsonl"))
 
 
+def runs_below(folder: pathlib.Path) -> list[pathlib.Path]:
+    """The run folders at any depth under ``folder`` (a run's own subfolders are not looked
+    into), in path order."""
+    found = []
+    for child in sorted(p for p in folder.iterdir() if p.is_dir()):
+        found += [child] if is_run(child) else runs_below(child)
+    return found
+
+
 def find_runs(folders: list[pathlib.Path]) -> list[pathlib.Path]:
-    """Each folder that is a run, or else its subfolders that are; FileNotFoundError naming a
-    folder that is neither."""
+    """Each folder that is a run, or else the runs at any depth below it; FileNotFoundError
+    naming a folder that is neither."""
     runs = []
     for folder in folders:
         if not folder.is_dir():
             raise FileNotFoundError(f"no run folder at {folder}")
-        found = [folder] if is_run(folder) else sorted(
-            child for child in folder.iterdir() if child.is_dir() and is_run(child))
+        found = [folder] if is_run(folder) else runs_below(folder)
         if not found:
             raise FileNotFoundError(f"{folder} holds no run (no config.yaml or scores.jsonl in "
-                                    f"it or its subfolders)")
+                                    f"it or any folder below it)")
         runs += found
     return runs
 
@@ -167,8 +175,9 @@ def summarize(logdirs: list[pathlib.Path], policy: str = "target") -> str:
     scores, speeds, described = {}, {}, {}
     for logdir in find_runs(logdirs):
         label = run_label(logdir)
-        if label in scores:
-            label = f"{label} ({logdir.name})"
+        if label in scores:  # several runs of one method: the later ones say where they are
+            named = f"{label} ({logdir.name})"
+            label = named if named not in scores else f"{label} ({logdir})"
         records = read_jsonl(logdir / "scores.jsonl")
         scores[label] = scores_by_step(records, policy)
         speeds[label] = speed_summary(read_jsonl(logdir / "metrics.jsonl"))

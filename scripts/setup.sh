@@ -1,7 +1,18 @@
 #!/usr/bin/env bash
 # One-command setup: find a Python >= 3.12 (PATH first, then pyenv), make .venv, install -e .[dev].
+#   bash scripts/setup.sh             CPU jax (the default)
+#   bash scripts/setup.sh --cuda      the CUDA 12 build of the pinned jax as well (--cuda=13: CUDA 13)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+extras=dev
+for arg in "$@"; do
+  case "$arg" in
+    --cuda|--cuda=12) extras=dev,cuda12 ;;
+    --cuda=13) extras=dev,cuda13 ;;
+    *) echo "setup: unknown option '$arg'; valid: --cuda, --cuda=12, --cuda=13" >&2; exit 2 ;;
+  esac
+done
 
 python_is_new_enough() {
   "$1" -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)' >/dev/null 2>&1
@@ -43,5 +54,5 @@ if [ ! -x .venv/bin/python ] || ! python_is_new_enough .venv/bin/python; then
   "$PYTHON" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e '.[dev]'
+.venv/bin/python -m pip install -q -e ".[$extras]"
 echo "setup: done. Activate with 'source .venv/bin/activate'."

@@ -1,6 +1,7 @@
 """Command line: a debug smoke run of the real agent, resume/complete detection, bad input."""
 
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -215,3 +216,47 @@ def test_the_run_command_completes_a_debug_run_of_each_newer_task(env, tmp_path)
     videos = sorted(p.name for p in (logdir / "videos").iterdir())
     assert videos == [f"eval_target_{0:09d}.gif", f"eval_target_{steps:09d}.gif"]
     assert (logdir / "checkpoints" / str(steps)).is_dir()
+
+
+def _tree_bytes(folder: pathlib.Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def test_logs_without_a_checkpoint_are_never_overwritten_by_another_run(tmp_path):
+    base = ["--env=blind_nav", "--configs=debug", f"--logdir={tmp_path}"]
+    original = cli.parse_args(base + ["--seeds=4"])
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(cli.to_plain(original)))
+    (tmp_path / "scores.jsonl").write_text('{"step": 0, "seed": 0, "score": 1.0}\n')
+    before = _tree_bytes(tmp_path)
+    # another config (1 seed instead of 4): refused, naming what differs and what to do
+    with pytest.raises(cli.UsageError, match=r"no checkpoint to resume.*run.seeds.*another "
+                                             r"--logdir, or delete the folder"):
+        cli.check_resume_config(tmp_path, cli.parse_args(base + ["--seeds=1"]))
+    # the same run, stopped before its first checkpoint, starts over (it writes the same logs)
+    cli.check_resume_config(tmp_path, cli.parse_args(base + ["--seeds=4"]))
+    # logs with no config.yaml to say whose they are: refused as well
+    (tmp_path / "config.yaml").unlink()
+    with pytest.raises(cli.UsageError, match="no config.yaml says which run wrote them"):
+        cli.check_resume_config(tmp_path, cli.parse_args(base + ["--seeds=4"]))
+    del before["config.yaml"]
+    assert _tree_bytes(tmp_path) == before
+
+
+def test_checkpoints_without_their_config_are_refused(tmp_path):
+    base = ["--env=blind_nav", "--configs=debug", f"--logdir={tmp_path}"]
+    (tmp_path / "checkpoints" / "110").mkdir(parents=True)
+    with pytest.raises(cli.UsageError, match="holds checkpoints but no config.yaml"):
+        cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=110"]))
+
+
+def test_the_run_command_exits_2_and_leaves_such_a_logdir_as_it_was(tmp_path, capsys):
+    logdir = tmp_path / "committed"
+    logdir.mkdir()
+    (logdir / "scores.jsonl").write_text('{"step": 0, "seed": 0, "score": 1.0}\n')
+    before = _tree_bytes(logdir)
+    code = cli.main(["--env=blind_nav", "--configs=debug", f"--logdir={logdir}",
+                     "--compile_cache=none"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no checkpoint to resume" in err and err.count("\n") == 1
+    assert _tree_bytes(logdir) == before

@@ -333,3 +333,14 @@ def test_bad_budget_flags_exit_2(flag, tmp_path, capsys):
                          f"--out={tmp_path}", flag], launch=lambda *a: 0) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: {flag.split('=')[0]}") and err.count("\n") == 1
+
+
+def test_the_default_output_folder_is_not_the_committed_results(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    calls = []
+    compare.main(["--env=blind_nav", "--methods=scaffolder", "--seeds=1"],
+                 launch=_fake_launcher(calls))
+    (method, command), = calls
+    assert f"--logdir={pathlib.Path('logs/compare/blind_nav/runs/scaffolder')}" in command
+    assert (tmp_path / "logs/compare/blind_nav/summary.json").exists()
+    assert not (tmp_path / "experiments").exists()

@@ -286,3 +286,20 @@ def test_link_problems_name_what_is_wrong():
     assert "outside the repository" in link_problem("README.md", "../shared/spec/tasks.md")
     assert "not a tracked" in link_problem("README.md", "docs/missing.md")
     assert "no heading" in link_problem("README.md", "docs/algorithm.md#no-such-section")
+
+
+def test_the_cuda_extras_install_the_pinned_jax():
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    pinned = next(d for d in project["dependencies"] if d.startswith("jax=="))
+    extras = project["optional-dependencies"]
+    for cuda in ("cuda12", "cuda13"):
+        assert extras[cuda] == [pinned.replace("jax==", f"jax[{cuda}]==")]
+
+
+def test_setup_refuses_an_unknown_option_with_exit_2():
+    result = subprocess.run(["bash", str(ROOT / "scripts" / "setup.sh"), "--gpu"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert "--gpu" in result.stderr and "--cuda" in result.stderr

@@ -93,3 +93,18 @@ def test_a_folder_of_runs_is_read_and_a_folder_without_runs_exits_2(tmp_path, ca
     with pytest.raises(SystemExit) as exit_info:
         summarize.main([str(tmp_path / "empty")])
     assert exit_info.value.code == 2 and "holds no run" in capsys.readouterr().err
+
+
+def test_runs_are_found_at_any_depth_and_not_inside_a_run(tmp_path):
+    # experiments/results/<task>/ holds runs one and two levels down, as car_flag's does
+    (tmp_path / "gamma98" / "runs").mkdir(parents=True)
+    (tmp_path / "runs").mkdir()
+    deep = _write_run(tmp_path / "gamma98" / "runs" / "scaffolder", "scaffolder",
+                      [(0, 0, "target", 0.25)])
+    shallow = _write_run(tmp_path / "runs" / "scaffolder", "scaffolder",
+                         [(0, 0, "target", 0.75)])
+    (deep / "tb" / "seed_0").mkdir(parents=True)   # a run's own folders are not runs
+    _write_run(deep / "tb" / "seed_0" / "nested", "dreamerv3", [(0, 0, "target", 0.5)])
+    assert summarize.find_runs([tmp_path]) == [deep, shallow]
+    text = summarize.summarize([tmp_path])
+    assert "0.250 ± 0.000" in text and "0.750 ± 0.000" in text and "dreamerv3" not in text
