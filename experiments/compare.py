@@ -45,6 +45,8 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
+import numpy as np
+import scipy.stats
 import yaml
 
 from envs_mjx import registry
@@ -137,12 +139,49 @@ def curve(run: Run) -> tuple[list[int], list[float], list[float]]:
     return (steps, [statistics.median(v) for v in values], [standard_error(v) for v in values])
 
 
+CONFIDENCE = 0.95
+BOOTSTRAP_RESAMPLES = 10_000
+IQM_MIN_SEEDS = 5  # the interquartile mean trims a quarter at each end: too few seeds below this
+
+
+def iqm(values, axis=-1):
+    """Interquartile mean: the mean of the middle half (scipy's 25% trimmed mean)."""
+    return scipy.stats.trim_mean(values, 0.25, axis=axis)
+
+
+def bootstrap_interval(values: list[float], statistic) -> list[float] | None:
+    """Percentile bootstrap 95% interval of ``statistic`` over the seeds (scipy.stats.bootstrap,
+    a fixed generator so that a summary redrawn from the same runs is the same); None below two
+    seeds."""
+    if len(values) < 2:
+        return None
+    result = scipy.stats.bootstrap((np.asarray(values, float),), statistic,
+                                   n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=CONFIDENCE,
+                                   method="percentile", rng=np.random.default_rng(0))
+    interval = result.confidence_interval
+    return [float(interval.low), float(interval.high)]
+
+
+def permutation_p_value(values: list[float], reference: list[float]) -> float | None:
+    """Two-sided permutation test of the difference of the seeds' mean scores (exact where the
+    splits are few, as with a handful of seeds per method); None below two seeds a side."""
+    if len(values) < 2 or len(reference) < 2:
+        return None
+    result = scipy.stats.permutation_test(
+        (np.asarray(values, float), np.asarray(reference, float)),
+        lambda a, b, axis: np.mean(a, axis=axis) - np.mean(b, axis=axis),
+        permutation_type="independent", alternative="two-sided", vectorized=True,
+        n_resamples=BOOTSTRAP_RESAMPLES, rng=np.random.default_rng(0))
+    return float(result.pvalue)
+
+
 def final_result(run: Run) -> dict:
     """The run's score at its last complete evaluation step (null fields where it has none)."""
     config_run = run.config.get("run") or {}
     result = {"logdir": str(run.logdir), "size": run.config.get("size"),
               "run_steps": config_run.get("steps"), "seeds": len(run.seeds), "step": None,
-              "mean": None, "se": None, "median": None, "per_seed": {},
+              "mean": None, "se": None, "median": None, "mean_ci": None, "median_ci": None,
+              "iqm": None, "iqm_ci": None, "per_seed": {},
               "episodes_per_seed": {}, "episodes": None}
     steps = complete_steps(run)
     if not steps:
@@ -151,8 +190,13 @@ def final_result(run: Run) -> dict:
     values = [run.scores[step][seed] for seed in run.seeds]
     episodes = {seed: run.episodes.get(step, {}).get(seed) for seed in run.seeds}
     known = [count for count in episodes.values() if count is not None]
+    enough_for_iqm = len(values) >= IQM_MIN_SEEDS
     result.update(step=step, mean=statistics.fmean(values), se=standard_error(values),
                   median=statistics.median(values),
+                  mean_ci=bootstrap_interval(values, np.mean),
+                  median_ci=bootstrap_interval(values, np.median),
+                  iqm=float(iqm(values)) if enough_for_iqm else None,
+                  iqm_ci=bootstrap_interval(values, iqm) if enough_for_iqm else None,
                   per_seed={seed: run.scores[step][seed] for seed in run.seeds},
                   episodes_per_seed=episodes,
                   episodes=sum(known) if len(known) == len(episodes) else None)
@@ -186,6 +230,10 @@ def summarise(runs: list[Run]) -> dict[str, dict]:
                                                  high["median"]) if both else None)
         result["overlaps_dreamerv3"] = (intervals_overlap(result, low)
                                         if low is not None and name != LOW else None)
+        result["p_vs_dreamerv3"] = (
+            permutation_p_value(list(result["per_seed"].values()),
+                                list(low["per_seed"].values()))
+            if low is not None and name != LOW else None)
     return results
 
 
@@ -206,28 +254,41 @@ def _episodes_cell(result: dict) -> str:
     return f"{per_seed} / {result['episodes']:,}"
 
 
+def _interval(interval: list[float] | None) -> str:
+    return "" if interval is None else f" [{interval[0]:.3f}, {interval[1]:.3f}]"
+
+
 def summary_markdown(env: str, command: str, results: dict[str, dict]) -> str:
     lines = [f"# {env}: final target-policy scores", "", "Produced by:", "",
              f"    {command}", "",
              "| method | size | env steps per run | final step | seeds | episodes per seed / "
-             "total | mean ± SE | median | normalised (mean) | normalised (median) | "
-             "overlaps dreamerv3 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "total | median [95% CI] | normalised (median) | mean ± SE [95% CI] | "
+             "normalised (mean) | IQM [95% CI] | p vs dreamerv3 | overlaps dreamerv3 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         steps = "-" if r["run_steps"] is None else f"{r['run_steps']:,}"
         final = "-" if r["step"] is None else f"{r['step']:,}"
-        score = "-" if r["mean"] is None else f"{r['mean']:.3f} ± {r['se']:.3f}"
+        mean = ("-" if r["mean"] is None
+                else f"{r['mean']:.3f} ± {r['se']:.3f}{_interval(r.get('mean_ci'))}")
+        median = ("-" if r["median"] is None
+                  else f"{r['median']:.3f}{_interval(r.get('median_ci'))}")
+        middle = ("-" if r.get("iqm") is None
+                  else f"{r['iqm']:.3f}{_interval(r.get('iqm_ci'))}")
         overlap = {True: "yes", False: "no", None: "-"}[r["overlaps_dreamerv3"]]
         lines.append(f"| {name} | {r['size'] or '-'} | {steps} | {final} | {r['seeds']} | "
-                     f"{_episodes_cell(r)} | {score} | {_number(r['median'])} | "
-                     f"{_number(r['normalised'])} | {_number(r['normalised_median'])} | "
-                     f"{overlap} |")
+                     f"{_episodes_cell(r)} | {median} | {_number(r['normalised_median'])} | "
+                     f"{mean} | {_number(r['normalised'])} | {middle} | "
+                     f"{_number(r.get('p_vs_dreamerv3'))} | {overlap} |")
     lines += ["",
               "Each seed's score is its mean episode score at the final step, the last "
-              "evaluation step that every seed of the run reached; mean, standard error (std "
-              "with ddof=1 / sqrt(n)) and median are over seeds. Normalised: (score - "
-              f"{LOW}) / ({HIGH} - {LOW}), from the means or the medians, where both of those "
-              f"runs exist. Overlaps {LOW}: whether the mean ± SE intervals overlap.", ""]
+              "evaluation step that every seed of the run reached; median, mean, standard error "
+              "(std with ddof=1 / sqrt(n)) and interquartile mean (IQM, from "
+              f"{IQM_MIN_SEEDS} seeds) are over seeds, with percentile-bootstrap 95% "
+              f"confidence intervals ({BOOTSTRAP_RESAMPLES:,} resamples of the seeds). "
+              f"Normalised: (score - {LOW}) / ({HIGH} - {LOW}), from the medians (the paper's "
+              "measure) or the means, where both of those runs exist. p vs "
+              f"{LOW}: two-sided permutation test of the difference of mean seed scores. "
+              f"Overlaps {LOW}: whether the mean ± SE intervals overlap.", ""]
     return "\n".join(lines)
 
 

@@ -6,6 +6,7 @@ import pathlib
 import signal
 import sys
 
+import numpy as np
 import pytest
 import yaml
 
@@ -136,12 +137,15 @@ def test_plot_only_writes_the_png_json_and_markdown(tmp_path, capsys):
     assert summary["methods"]["dreamerv3"]["overlaps_dreamerv3"] is None
     markdown = (tmp_path / "summary.md").read_text()
     assert f"python -m experiments.compare {' '.join(argv)}" in markdown
-    assert "| scaffolder | debug | 2,000 | 1,000 | 3 | 6 / 18 | 0.300 ± 0.153 | 0.200 | 0.167 " \
-           "| 0.000 | yes |" in markdown
-    assert "| dreamerv3 | debug | 2,000 | 2,000 | 3 | 4 / 12 | 0.200 ± 0.058 | 0.200 | 0.000 " \
-           "| 0.000 | - |" in markdown
-    assert "| dreamerv3_privileged | debug | 2,000 | 2,000 | 3 | 5 / 15 | 0.800 ± 0.115 | " \
-           "0.800 | 1.000 | 1.000 | no |" in markdown
+    assert ("| scaffolder | debug | 2,000 | 1,000 | 3 | 6 / 18 | 0.200 [0.100, 0.600] | 0.000 | "
+            "0.300 ± 0.153 [0.100, 0.600] | 0.167 | - | 0.900 | yes |") in markdown
+    # 3 seeds against 3, every upper-bound seed above every dreamerv3 seed: the observed split
+    # and its mirror are 2 of the C(6, 3) = 20, so p = 0.1
+    assert summary["methods"]["dreamerv3_privileged"]["p_vs_dreamerv3"] == pytest.approx(0.1)
+    assert ("| dreamerv3 | debug | 2,000 | 2,000 | 3 | 4 / 12 | 0.200 [0.100, 0.300] | 0.000 | "
+            "0.200 ± 0.058 [0.100, 0.300] | 0.000 | - | - | - |") in markdown
+    assert ("| dreamerv3_privileged | debug | 2,000 | 2,000 | 3 | 5 / 15 | 0.800 [0.600, 1.000] | "
+            "1.000 | 0.800 ± 0.115 [0.600, 1.000] | 1.000 | - | 0.100 | no |") in markdown
     assert "| scaffolder |" in capsys.readouterr().out
     # --methods picks some of the runs
     assert compare.main(argv + ["--methods=scaffolder"]) == 0
@@ -344,3 +348,32 @@ def test_the_default_output_folder_is_not_the_committed_results(tmp_path, monkey
     assert f"--logdir={pathlib.Path('logs/compare/blind_nav/runs/scaffolder')}" in command
     assert (tmp_path / "logs/compare/blind_nav/summary.json").exists()
     assert not (tmp_path / "experiments").exists()
+
+
+def test_statistics_against_hand_checked_values():
+    # exact permutation test: of the 20 ways to split {1..6} into two triples, only
+    # {4,5,6}|{1,2,3} and its mirror are as far apart as observed
+    assert compare.permutation_p_value([4, 5, 6], [1, 2, 3]) == pytest.approx(0.1)
+    assert compare.permutation_p_value([1.0], [2.0, 3.0]) is None
+    # the interquartile mean of 0..7 is the mean of 2, 3, 4, 5
+    assert compare.iqm([0, 1, 2, 3, 4, 5, 6, 7]) == pytest.approx(3.5)
+    # resampling two seeds (0 and 1) gives means 0, 0.5, 1 with chances 1/4, 1/2, 1/4: the
+    # 2.5th and 97.5th percentiles are 0 and 1
+    assert compare.bootstrap_interval([0.0, 1.0], np.mean) == [0.0, 1.0]
+    assert compare.bootstrap_interval([0.5] * 4, np.mean) == [0.5, 0.5]
+    assert compare.bootstrap_interval([0.5], np.mean) is None
+
+
+def _run_of(name, per_seed):
+    seeds = tuple(range(len(per_seed)))
+    return compare.Run(name=name, logdir=pathlib.Path(name), config={}, seeds=seeds,
+                       scores={0: dict(zip(seeds, per_seed))}, episodes={})
+
+
+def test_iqm_needs_five_seeds():
+    results = compare.summarise([_run_of("dreamerv3", [0.0, 0.1, 0.2, 0.3]),
+                                 _run_of("scaffolder", [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7])])
+    assert results["dreamerv3"]["iqm"] is None and results["dreamerv3"]["iqm_ci"] is None
+    assert results["scaffolder"]["iqm"] == pytest.approx(0.35)
+    low, high = results["scaffolder"]["iqm_ci"]
+    assert 0.0 <= low <= 0.35 <= high <= 0.7
