@@ -303,3 +303,14 @@ def test_setup_refuses_an_unknown_option_with_exit_2():
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert "--gpu" in result.stderr and "--cuda" in result.stderr
+
+
+def test_the_package_names_its_version_and_licence():
+    import tomllib
+
+    import scaffolder_jax
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert scaffolder_jax.__version__ == project["version"]
+    assert project["license"] == "Apache-2.0" and project["license-files"] == ["LICENSE"]
+    assert (ROOT / "LICENSE").read_text().split()[:4] == ["Apache", "License", "Version", "2.0,"]
