@@ -245,6 +245,7 @@ class Env(abc.ABC):
     action_spec: ActionSpec
     episode_length: int
     batch_shape: tuple[int, ...] = ()
+    score_name: str = "return"  # what ``score`` measures, for plots and tables
 
     def reset(self, key: jax.Array) -> EnvState:
         return self._reset(key)
@@ -298,6 +299,7 @@ class Wrapper(Env):
     action_spec = property(lambda self: self.env.action_spec)
     episode_length = property(lambda self: self.env.episode_length)
     batch_shape = property(lambda self: self.env.batch_shape)
+    score_name = property(lambda self: self.env.score_name)
     unwrapped = property(lambda self: self.env.unwrapped)
 
     def _reset(self, key):

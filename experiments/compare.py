@@ -279,8 +279,17 @@ def summary_markdown(env: str, command: str, results: dict[str, dict]) -> str:
                      f"{_episodes_cell(r)} | {median} | {_number(r['normalised_median'])} | "
                      f"{mean} | {_number(r['normalised'])} | {middle} | "
                      f"{_number(r.get('p_vs_dreamerv3'))} | {overlap} |")
+    low, high = results.get(LOW), results.get(HIGH)
+    if low and high and low["median"] is not None and high["median"] is not None and (
+            high["median"] <= low["median"] or intervals_overlap(high, low)):
+        lines += ["", f"**Warning**: the upper bound is not clearly above the lower bound "
+                      f"({HIGH} median {high['median']:.3f}, mean {high['mean']:.3f} ± "
+                      f"{high['se']:.3f}; {LOW} median {low['median']:.3f}, mean "
+                      f"{low['mean']:.3f} ± {low['se']:.3f}), so the normalised scores, which "
+                      f"divide by their gap, measure little."]
     lines += ["",
-              "Each seed's score is its mean episode score at the final step, the last "
+              f"Scores are the env's {score_name(env)}. Each seed's score is its mean episode "
+              "score at the final step, the last "
               "evaluation step that every seed of the run reached; median, mean, standard error "
               "(std with ddof=1 / sqrt(n)) and interquartile mean (IQM, from "
               f"{IQM_MIN_SEEDS} seeds) are over seeds, with percentile-bootstrap 95% "
@@ -297,6 +306,32 @@ def summary_json(env: str, command: str, results: dict[str, dict]) -> str:
                       indent=2) + "\n"
 
 
+def score_name(env: str) -> str:
+    """What the env's score measures ("success rate", "return", ...)."""
+    try:
+        return registry.task_class(env).score_name
+    except ValueError:  # an env this checkout does not know
+        return "score"
+
+
+def explore_curve(run: Run) -> tuple[list[int], list[float]]:
+    """π⁺'s median over seeds at the steps where every seed evaluated it (none for methods
+    without a privileged policy)."""
+    records = read_jsonl(run.logdir / "scores.jsonl") if run.logdir.exists() else []
+    scores = scores_by_step(records, "explore")
+    steps = sorted(step for step, per_seed in scores.items() if set(run.seeds) <= set(per_seed))
+    return steps, [statistics.median(scores[step][seed] for seed in run.seeds) for step in steps]
+
+
+LOG_AXIS_RATIO = 10  # runs whose budgets differ this much share a log x-axis
+
+
+def needs_log_axis(last_steps: list[int]) -> bool:
+    """Whether the runs' final steps differ by ``LOG_AXIS_RATIO`` or more."""
+    positive = [step for step in last_steps if step > 0]
+    return bool(positive) and max(positive) >= LOG_AXIS_RATIO * min(positive)
+
+
 def plot_curves(runs: list[Run], env: str, path: pathlib.Path) -> None:
     # Figure with the Agg canvas directly: no pyplot, so no global backend or figure state.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -305,20 +340,28 @@ def plot_curves(runs: list[Run], env: str, path: pathlib.Path) -> None:
     figure = Figure(figsize=(7, 4.5), layout="constrained")
     FigureCanvasAgg(figure)
     axes = figure.add_subplot()
+    last_steps = []
     for run in runs:
         steps, medians, errors = curve(run)
         if not steps:
             continue
+        last_steps.append(steps[-1])
         line, = axes.plot(steps, medians, marker="o", markersize=3,
                           label=f"{run.name} (n={len(run.seeds)})")
         axes.fill_between(steps, [m - e for m, e in zip(medians, errors)],
                           [m + e for m, e in zip(medians, errors)], color=line.get_color(),
                           alpha=0.2, linewidth=0)
+        explore_steps, explore_medians = explore_curve(run)
+        if explore_steps:
+            axes.plot(explore_steps, explore_medians, linestyle="--", color=line.get_color(),
+                      label=f"{run.name} π⁺ (privileged, not deployed)")
+    if needs_log_axis(last_steps):
+        axes.set_xscale("symlog", linthresh=min(s for s in last_steps if s > 0) / 10)
     axes.set_title(f"{env}: median over seeds ± standard error")
     axes.set_xlabel("env steps")
-    axes.set_ylabel("score (target policy)")
+    axes.set_ylabel(f"{score_name(env)} (target policy unless marked)")
     if axes.lines:
-        axes.legend()
+        axes.legend(fontsize="small")
     axes.grid(alpha=0.3)
     figure.savefig(path, dpi=120)
 

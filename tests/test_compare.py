@@ -377,3 +377,42 @@ def test_iqm_needs_five_seeds():
     assert results["scaffolder"]["iqm"] == pytest.approx(0.35)
     low, high = results["scaffolder"]["iqm_ci"]
     assert 0.0 <= low <= 0.35 <= high <= 0.7
+
+
+def test_plots_and_tables_say_what_the_score_measures():
+    assert compare.score_name("blind_nav") == "success rate"
+    assert compare.score_name("car_flag") == "return"
+    assert compare.score_name("blind_cube") == "success rate"
+    assert compare.score_name("noisy_monkey") == "handholds reached"
+    assert compare.needs_log_axis([16_000, 500_000]) and not compare.needs_log_axis([16_000, 20_000])
+
+
+def test_the_summary_warns_when_the_upper_bound_has_not_learnt(tmp_path):
+    runs = [_run_of("dreamerv3", [0.5, 0.6]), _run_of("dreamerv3_privileged", [0.4, 0.5]),
+            _run_of("scaffolder", [0.9, 1.0])]
+    markdown = compare.summary_markdown("car_flag", "cmd", compare.summarise(runs))
+    assert ("**Warning**: the upper bound is not clearly above the lower bound "
+            "(dreamerv3_privileged median 0.450") in markdown
+    # above it, but within a standard error: still a warning
+    close = [_run_of("dreamerv3", [0.4, 0.6]), _run_of("dreamerv3_privileged", [0.5, 0.7])]
+    assert "Warning" in compare.summary_markdown("car_flag", "cmd", compare.summarise(close))
+    learnt = [_run_of("dreamerv3", [0.40, 0.42]), _run_of("dreamerv3_privileged", [0.9, 0.92])]
+    assert "Warning" not in compare.summary_markdown("car_flag", "cmd", compare.summarise(learnt))
+
+
+def test_the_privileged_policy_is_drawn_where_the_run_evaluated_it(tmp_path):
+    logdir = tmp_path / "scaffolder"
+    _write_run(logdir, "scaffolder", SCORES["scaffolder"])
+    with open(logdir / "scores.jsonl", "a") as f:
+        for seed, score in zip(SEEDS, (0.2, 0.4, 0.9)):
+            f.write(json.dumps({"step": 1000, "seed": seed, "policy": "explore",
+                                "score": score}) + "\n")
+    # the fixture's runs evaluate π⁺ at 9.0 at every step; step 1000's later lines win
+    run = compare.read_run(logdir)
+    assert compare.explore_curve(run) == ([0, 1000], [9.0, 0.4])
+    # a method without a privileged policy has no π⁺ curve
+    target_only = tmp_path / "dreamerv3"
+    target_only.mkdir()
+    (target_only / "scores.jsonl").write_text(
+        json.dumps({"step": 0, "seed": 0, "policy": "target", "score": 0.5}) + "\n")
+    assert compare.explore_curve(compare.read_run(target_only)) == ([], [])

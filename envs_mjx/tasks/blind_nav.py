@@ -62,6 +62,8 @@ def move(agent: jax.Array, action_index: jax.Array, grid_size: int) -> jax.Array
 class BlindNav(Env):
     """Find an invisible goal on a grid from your own position only."""
 
+    score_name = "success rate"  # the return: 1 on reaching the goal
+
     @dataclasses.dataclass(frozen=True)
     class Config:
         grid_size: int = 15

@@ -106,6 +106,8 @@ def touch_step(physics: BumpsPhysics, chosen: jax.Array, grid_size: int):
 class Bumps2D(Env):
     """Touch both bumps, then stay on the bigger one."""
 
+    score_name = "success rate"  # the return: 1 on success, which ends the episode
+
     @dataclasses.dataclass(frozen=True)
     class Config:
         grid_size: int = 4

@@ -606,6 +606,8 @@ class NoisyMonkey(Env):
         return next_state(state, data, observe(raw, obs_key, self.config.noise_std), reward,
                           terminated, new_info, metrics)
 
+    score_name = "handholds reached"
+
     def score(self, episode):
         """Handholds reached: the episode's final (= largest) next-handhold index."""
         return episode["max"]["max_handholds_grabbed"]

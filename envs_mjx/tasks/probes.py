@@ -194,6 +194,8 @@ class ProbeCue(_Probe):
     def _success(self, physics, action_index):
         return (action_index == physics.cue).astype(jnp.float32)
 
+    score_name = "success rate"
+
     def score(self, episode):
         return episode["sum"]["success"]
 
@@ -224,6 +226,8 @@ class ProbePrivilegedCue(_Probe):
 
     def _success(self, physics, action_index):
         return (action_index == physics.cue).astype(jnp.float32)
+
+    score_name = "success rate"
 
     def score(self, episode):
         return episode["sum"]["success"]

@@ -609,6 +609,8 @@ class ShadowHandTask(Env):
         info = {"sim_state": sim_state(self.layout, qpos, qvel, goal)}
         return next_state(state, data, obs, reward, dropped & ~unstable, info, metrics)
 
+    score_name = "success rate"
+
     def score(self, episode):
         """Success: whether any step of the episode reached the goal orientation."""
         return episode["max"]["is_success"]
