@@ -596,8 +596,8 @@ class Agent:
             losses = {k: v for k, v in metrics.items() if k.startswith("loss/")}
             # The barrier makes the check one small kernel whose flag the selects read. Without
             # it XLA copies the check, with the last scalar ops of every loss it reads, into
-            # each fusion that selects a parameter leaf: a third of the debug update's
-            # instructions (34,122 of them, 22,280 with the barrier).
+            # each fusion that selects a parameter leaf, about a third of the update's
+            # instructions (benchmarks/results/LEARNED.md).
             finite = jax.lax.optimization_barrier(_all_finite((losses, grads_norms)))
             metrics.update({f"grad_norm/{k}": v for k, v in grads_norms.items()})
             metrics["nonfinite"] = 1.0 - finite.astype(f32)

@@ -164,7 +164,7 @@ def _over_seeds(fn, in_axes=0):
     slice and gets the axis put back. The same computation, to float rounding (XLA may order a
     batched and an unbatched reduction differently, as it does for different seed counts). It
     lowers faster, since vmap's batching rules run for every traced primitive even at size 1
-    (CPU, large blind_cube chunk: 31.2 s against 36.5 s), and lowering is on the path to the
+    (benchmarks/results/LEARNED.md, compile time), and lowering is on the path to the
     first step: the chunk's compile starts when its lowering ends, and with a warm compilation
     cache the lowerings are the whole compile phase. Decided from the argument shapes at trace
     time, so one function serves any seed count."""
@@ -341,8 +341,9 @@ def _trace_once(fn, *args):
 
     The chunk's loop needs the shapes of one iteration's outputs before it can start. Asking
     ``jax.eval_shape`` for them would trace the iteration a second time, and tracing the hand
-    env and the update is a third of the time to the first chunk (CPU, blind_cube debug: 19 of
-    60 s). The replay binds the recorded primitives without running their Python again."""
+    env and the update is a large share of the time to the first chunk
+    (benchmarks/results/LEARNED.md). The replay binds the recorded primitives without running
+    their Python again."""
     closed, out_shapes = jax.make_jaxpr(fn, return_shape=True)(*args)
     replay_flat = jex_core.jaxpr_as_fun(closed)
     out_tree = jax.tree.structure(out_shapes)
@@ -630,8 +631,8 @@ def compile_run(setup: Setup, abstract_state: RunState, report=_silent,
     chunk first; XLA compiles without holding it, so each compile starts in its own thread as
     soon as its lowering ends, and this returns once the last lowering has ended, the compiles
     still running (see ``Compiled``). The time to the first chunk is then about the chunk's
-    lowering plus its compile (on the H100, large blind_cube: chunk lowering 25 s, compile
-    194 s), not the sum of every lowering, the longest compile, and the initialiser, the first
+    lowering plus its compile (the longest of them by far), not the sum of every lowering, the
+    longest compile, and the initialiser, the first
     evaluation and the prefill run one after another. ``seconds`` holds each lowering's and
     compile's own duration (the compiles overlap). ``report(message)`` hears of each phase as it
     ends, from the compiling thread, so a run stopped during a long compile still says where

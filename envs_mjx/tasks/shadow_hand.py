@@ -87,9 +87,8 @@ TOUCH_REGIONS: tuple[tuple[str, tuple[str, ...]], ...] = (
 class HandConfig:
     """Settings shared by the hand tasks (each task's ``Config`` subclasses this)."""
 
-    # 92 native sensors | 20 coarse regions (docs/tasks.md §5.4). The 92 stay: on an H100 at 1024
-    # envs they add 0.3% to the step (8,316 vs 8,338 env steps/s without touch, 2026-12-13),
-    # far under the 25% that would switch to the regions.
+    # 92 native sensors | 20 coarse regions (docs/tasks.md §5.4). The 92 stay: they add well
+    # under the 25% of the step that would switch to the regions (benchmarks/results/LEARNED.md).
     touch_regions: int = 92
     episode_length: int = 100
     solver_iterations: int = 10  # docs/tasks.md §5.4 decision (original: 20; tests compare the two)
