@@ -4,7 +4,7 @@
         [--train_ratio=16] [--num_envs=256] [--seeds=1] [--parts=env_step,act,update,chunk] \
         [--configs=...] [--lower_only] [--dump_hlo=DIR] [--agent.rssm.hoist_weight_grads=False ...]
 
-``experiments.run`` compiles three programs before its first chunk (``loop.compile_run``:
+``experiments.run`` compiles three programs before its first chunk (``compilation.compile_run``:
 prefill, chunk and evaluation, in parallel threads; a new run's initialiser too). Each holds
 the env step, and the chunk also the agent's act and update, so their compile times alone do
 not say which piece is expensive.
@@ -15,8 +15,8 @@ them, so each time is that piece's own:
 - ``act``: one acting step of one seed's agent for those envs;
 - ``update``: one ``Agent.update`` of one seed on a replay batch of the run's shape;
 - ``prefill``, ``chunk``, ``evaluate``, ``init``: the run's own programs
-  (``loop.run_lowerings``, which ``compile_run`` compiles; ``init`` only for a new run);
-- ``phase``: a new run's whole compile phase as ``loop.compile_run`` has it, the four programs
+  (``compilation.run_lowerings``, which ``compile_run`` compiles; ``init`` only for a new run);
+- ``phase``: a new run's whole compile phase as ``compilation.compile_run`` has it, the four programs
   lowered one after another and compiled in threads beside that: ``lower_s`` is the lowerings'
   sum, ``wall_s`` the time from the first lowering to the last compile's end, ``seconds`` each
   lowering and compile, and ``compile_cache_requests``/``compile_cache_hits`` what the
@@ -113,10 +113,11 @@ def time_part(lower, compile_too: bool = True, dump_to: str | None = None) -> di
 
 def time_compile_phase(setup) -> dict:
     """The ``phase`` part (see the module docstring)."""
-    from scaffolder_jax import loop
+    from scaffolder_jax.runtime import compilation
+    from scaffolder_jax.runtime.seeds import abstract_run_state
 
     with common.compile_cache_counts() as counts:
-        compiled = loop.compile_run(setup, loop.abstract_run_state(setup), fresh=True)
+        compiled = compilation.compile_run(setup, abstract_run_state(setup), fresh=True)
         seconds = compiled.seconds   # waits for every compile
     lower_s = sum(v for k, v in seconds.items() if k.startswith("lower_"))
     return {"lower_s": lower_s, "compile_s": None, "hlo_instructions": None,
@@ -126,9 +127,10 @@ def time_compile_phase(setup) -> dict:
 def part_lowerings(setup) -> dict:
     """name -> a function lowering that part at the run's abstract shapes."""
     from benchmarks.throughput import replay_batch_shape
-    from scaffolder_jax import loop
+    from scaffolder_jax.runtime.compilation import run_lowerings
+    from scaffolder_jax.runtime.seeds import abstract_run_state
 
-    state = loop.abstract_run_state(setup)
+    state = abstract_run_state(setup)
     one = common.first_seed_shapes(state)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     step = jax.ShapeDtypeStruct((), jnp.int32)
@@ -144,7 +146,7 @@ def part_lowerings(setup) -> dict:
         "env_step": lambda: jax.jit(setup.train_env.step).lower(one.env, action),
         "act": lambda: jax.jit(act).lower(one.agent, one.carry, one.env, one.explore, key, step),
         "update": lambda: jax.jit(setup.agent.update).lower(one.agent, batch, key, step),
-        **loop.run_lowerings(setup, state, fresh=True),  # as compile_run has them
+        **run_lowerings(setup, state, fresh=True),  # as compile_run has them
     }
 
 

@@ -10,7 +10,7 @@ pulled to the host and handed back), the replay lives in host NumPy (a ring buff
 env, uniform windows drawn with NumPy, ``is_first[:, 0] = True``) and every update gets its batch
 copied to the device. Updates are the SAME jitted ``Agent.update`` as the fused loop, on the same
 schedule (``loop.make_schedule``: every K batched env steps, U updates), so the only difference
-from ``loop.make_train_chunk`` is where the loop, the replay and the data live.
+from ``make_train_chunk`` is where the loop, the replay and the data live.
 
 The experiment is built through ``experiments.run.parse_args`` (with ``--run.train_ratio=`` and
 ``--run.num_envs=`` overrides and any further dotted override given here), so model and env are
@@ -45,8 +45,10 @@ import numpy as np
 
 from benchmarks import common
 from experiments import run as run_cli
-from scaffolder_jax import loop
 from scaffolder_jax import replay as replay_lib
+from scaffolder_jax.runtime.chunk import full_chunk, host_counters, make_prefill, make_train_chunk
+from scaffolder_jax.runtime.config import Setup
+from scaffolder_jax.runtime.seeds import init_run_state
 
 TABLE_COLUMNS = ["arch", "env", "method", "size", "train_ratio", "num_envs", "env_steps_per_s",
                  "updates_per_s", "compile_s", "peak_mem_gb", "fused_over_host"]
@@ -124,7 +126,7 @@ class CompileTimer:
         return out
 
 
-def _host_functions(setup: loop.Setup) -> dict:
+def _host_functions(setup: Setup) -> dict:
     agent, env = setup.agent, setup.train_env
     num_envs = setup.schedule.num_envs
 
@@ -146,7 +148,7 @@ def _host_functions(setup: loop.Setup) -> dict:
 
 @dataclasses.dataclass
 class HostLoop:
-    setup: loop.Setup
+    setup: Setup
     fns: dict
     agent_state: object
     env_state: object
@@ -160,7 +162,7 @@ class HostLoop:
     updates: int = 0
 
 
-def init_host_loop(setup: loop.Setup, seed: int = 0) -> HostLoop:
+def init_host_loop(setup: Setup, seed: int = 0) -> HostLoop:
     agent_key, env_key, key, update_key = jax.random.split(jax.random.PRNGKey(seed), 4)
     num_envs, explores = setup.schedule.num_envs, setup.agent.has_explore_policy
     return HostLoop(
@@ -174,7 +176,7 @@ def init_host_loop(setup: loop.Setup, seed: int = 0) -> HostLoop:
         key=key, update_key=update_key, rng=np.random.default_rng(seed))
 
 
-def _pull_transition(setup: loop.Setup, env_state) -> dict:
+def _pull_transition(setup: Setup, env_state) -> dict:
     """o_t, r_t and the flags of every env, copied to the host in one transfer."""
     host = jax.device_get({"obs": replay_lib.select_stored(setup.task.obs_spec, env_state.obs),
                            "reward": env_state.reward, "is_first": env_state.is_first,
@@ -232,7 +234,7 @@ def iteration(h: HostLoop) -> tuple[float, float]:
     return middle - start, time.perf_counter() - middle
 
 
-def measure_host(setup: loop.Setup, seconds: float, warmup_iters: int) -> dict:
+def measure_host(setup: Setup, seconds: float, warmup_iters: int) -> dict:
     """Prefill, warm up, then whole iterations for ``seconds``: rates, compile time, split."""
     h = init_host_loop(setup)
     for _ in range(setup.schedule.prefill_steps):
@@ -262,20 +264,20 @@ def measure_host(setup: loop.Setup, seconds: float, warmup_iters: int) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
-def measure_fused(setup: loop.Setup, seconds: float) -> dict:
+def measure_fused(setup: Setup, seconds: float) -> dict:
     """AOT-compile the chunk, run one untimed chunk, then full chunks for ``seconds``."""
-    state = loop.make_prefill(setup)(loop.init_run_state(setup))
-    iters = loop.full_chunk(setup)
+    state = make_prefill(setup)(init_run_state(setup))
+    iters = full_chunk(setup)
     start = time.perf_counter()
-    chunk = loop.make_train_chunk(setup).lower(state, iters).compile()
+    chunk = make_train_chunk(setup).lower(state, iters).compile()
     compile_s = time.perf_counter() - start
     state, _ = chunk(state, iters)
-    before = loop.host_counters(state)
+    before = host_counters(state)
     start = time.perf_counter()
     chunks = 0
     while time.perf_counter() - start < seconds or chunks == 0:
         state, _ = chunk(state, iters)
-        after = loop.host_counters(state)  # the host sync each training chunk also makes
+        after = host_counters(state)  # the host sync each training chunk also makes
         chunks += 1
     elapsed = time.perf_counter() - start
     env_steps = int(after["env_steps"][0] - before["env_steps"][0])
@@ -301,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seconds", type=float, default=60.0, help="timed wall time per arch")
     parser.add_argument("--warmup_iters", type=int, default=2)
     parser.add_argument("--fused", action="store_true",
-                        help="also time the fused chunk (loop.make_train_chunk)")
+                        help="also time the fused chunk (make_train_chunk)")
     parser.add_argument("--out", default="benchmarks/results", help="results folder")
     return parser
 
@@ -318,7 +320,7 @@ def experiment_argv(args: argparse.Namespace, dotted: list[str]) -> list[str]:
     return argv + dotted
 
 
-def base_record(experiment, setup: loop.Setup, command: str) -> dict:
+def base_record(experiment, setup: Setup, command: str) -> dict:
     schedule = setup.schedule
     return {"date": common.utc_date(), "card": common.card_name(), "bench": "host_loop",
             "env": experiment.env, "method": experiment.method, "size": experiment.size,

@@ -113,14 +113,16 @@ def measure(setup, num_chunks: int) -> dict:
     """Compile as ``experiments.run`` does for a new run (evaluation and initialiser
     included), initialise and prefill while the chunk compiles, then one untimed chunk and
     ``num_chunks`` timed ones. ``compile_s`` is the time to the end of the first chunk."""
-    from scaffolder_jax import loop
+    from scaffolder_jax.runtime.chunk import full_chunk, make_train_chunk
+    from scaffolder_jax.runtime.compilation import compile_run
+    from scaffolder_jax.runtime.seeds import abstract_run_state, init_run_state
 
     start = time.perf_counter()
-    compiled = loop.compile_run(setup, loop.abstract_run_state(setup), report=_progress,
+    compiled = compile_run(setup, abstract_run_state(setup), report=_progress,
                                 fresh=True)
-    state = _block(compiled.prefill(loop.init_run_state(setup, init=compiled.init)))
-    chunk_fn = loop.make_train_chunk(setup)
-    full = loop.full_chunk(setup)
+    state = _block(compiled.prefill(init_run_state(setup, init=compiled.init)))
+    chunk_fn = make_train_chunk(setup)
+    full = full_chunk(setup)
     # every program, the evaluation's too, before any timing: no compile (nor its GEMM
     # autotuning on the card) runs beside a timed chunk
     _progress("compiled " + ", ".join(f"{k} {v:.1f} s" for k, v in compiled.seconds.items()))

@@ -53,10 +53,10 @@ def parse(argv):
 def update_pieces(setup) -> dict:
     """GFLOP of one update of one seed and of its pieces (see the module docstring)."""
     from scaffolder_jax import agent as agent_lib
-    from scaffolder_jax import loop
+    from scaffolder_jax.runtime.seeds import abstract_run_state
 
     agent = setup.agent
-    one = common.first_seed_shapes(loop.abstract_run_state(setup))
+    one = common.first_seed_shapes(abstract_run_state(setup))
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     batch = replay_batch_shape(setup, one.replay, key)
     data = jax.eval_shape(agent.preprocess, batch)

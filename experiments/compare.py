@@ -51,8 +51,8 @@ import yaml
 
 from envs_mjx import registry
 from experiments.summarize import episodes_by_step, read_jsonl, scores_by_step
-from scaffolder_jax.logger import standard_error
 from scaffolder_jax import config as agent_config_lib
+from scaffolder_jax.runtime.logger import standard_error
 
 LOW, HIGH = "dreamerv3", "dreamerv3_privileged"  # the normalisation's 0 and 1
 POLICY = "target"  # the policy a method deploys, so the one compared

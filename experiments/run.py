@@ -19,7 +19,7 @@ count must be a multiple of N), each seed's envs as well over ``--run.env_device
 same command runs on 1 or N devices, and a run may resume on another number of devices. With the
 multi-host environment variables set (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``,
 ``JAX_PROCESS_ID``, or a multi-task Slurm/Open MPI job), every host runs the same command and
-``jax.distributed`` joins them (``scaffolder_jax.distributed``).
+``jax.distributed`` joins them (``scaffolder_jax.runtime.distributed``).
 """
 
 from __future__ import annotations
@@ -37,9 +37,9 @@ from typing import Any
 import yaml
 
 from envs_mjx import registry
-from scaffolder_jax import checkpoint as checkpoint_lib
 from scaffolder_jax import config as agent_config_lib
-from scaffolder_jax.loop import RunConfig
+from scaffolder_jax.runtime import checkpoint as checkpoint_lib
+from scaffolder_jax.runtime.config import RunConfig
 
 # Named config blocks: top-level keys ("size", "method") and dotted overrides (values as text,
 # typed, or a function of the env name). ``debug`` makes everything tiny, for CPU smoke runs.
@@ -520,7 +520,7 @@ def prepare(experiment: Experiment, argv: list[str]):
     way (experiments/td_lambda.py) start here too."""
     import jax
 
-    from scaffolder_jax import distributed
+    from scaffolder_jax.runtime import distributed
 
     cache = compile_cache_dir(build_parser().parse_known_args(argv)[0].compile_cache, os.environ,
                               jax.config.jax_compilation_cache_dir)
@@ -545,7 +545,7 @@ def main(argv: list[str] | None = None) -> int:
     """Exit codes: 0 done, 1 training diverged (too many non-finite updates in a row), 2 bad
     input (one message, no traceback), 128 + the signal number after SIGINT (130) or SIGTERM
     (143) stopped the run with a checkpoint."""
-    from scaffolder_jax import distributed
+    from scaffolder_jax.runtime import distributed
 
     distributed.initialize()  # several hosts: join them before anything touches a device
     argv = sys.argv[1:] if argv is None else argv
@@ -553,11 +553,12 @@ def main(argv: list[str] | None = None) -> int:
     setup = prepare(experiment, argv)
     if setup is None:
         return 2
-    from scaffolder_jax import loop
+    from scaffolder_jax.runtime import host_loop
+    from scaffolder_jax.runtime.signals import RunStopped
 
     try:
-        loop.train(setup, pathlib.Path(experiment.logdir))
-    except loop.RunStopped as stopped:   # already reported by the loop's logger
+        host_loop.train(setup, pathlib.Path(experiment.logdir))
+    except RunStopped as stopped:   # already reported by the loop's logger
         return stopped.exit_code
     except checkpoint_lib.CheckpointError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -28,7 +28,7 @@ import sys
 
 import yaml
 
-from scaffolder_jax.logger import standard_error
+from scaffolder_jax.runtime.logger import standard_error
 
 
 def read_jsonl(path: pathlib.Path) -> list[dict]:

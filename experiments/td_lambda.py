@@ -2,7 +2,7 @@
 
 Trains Scaffolder exactly as ``experiments.run`` does (the same flags, config blocks and dotted
 overrides; the method is always scaffolder, with ``agent.td_probe`` on), in the one training loop
-(``loop.train``). At every evaluation point (every ``--every`` env steps, the first and the last
+(``train``). At every evaluation point (every ``--every`` env steps, the first and the last
 included) it collects about ``--transitions`` records of π⁻ in the real env per seed and
 compares Scaffolder's λ-return (NLI, v(s⁻, s⁺)) and the target λ-return (target WM, a critic on
 s⁻ alone) with the Monte-Carlo return (scaffolder_jax/td_lambda.py). Under ``--out`` (default:
@@ -226,7 +226,7 @@ def write_outputs(out: pathlib.Path, title: str, command: str) -> None:
 def drop_recomputed(path: pathlib.Path, resume_step: int | None) -> int:
     """Drop the records training will recompute: those above the checkpoint it resumes from,
     all of them where it starts afresh. Returns how many were dropped."""
-    from scaffolder_jax.logger import truncate_jsonl
+    from scaffolder_jax.runtime.logger import truncate_jsonl
 
     return truncate_jsonl(path, -1 if resume_step is None else resume_step)
 
@@ -237,8 +237,9 @@ def drop_recomputed(path: pathlib.Path, resume_step: int | None) -> int:
 
 
 def make_hook(setup, transitions: int, out: pathlib.Path, logger):
-    """``loop.train``'s ``after_evaluation``: analyse every seed, append its records."""
-    from scaffolder_jax import distributed, td_lambda
+    """``train``'s ``after_evaluation``: analyse every seed, append its records."""
+    from scaffolder_jax import td_lambda
+    from scaffolder_jax.runtime import distributed
 
     analysis = td_lambda.make_analysis(setup.agent, setup.task, transitions)
     seeds = setup.run.seeds
@@ -264,7 +265,7 @@ def make_hook(setup, transitions: int, out: pathlib.Path, logger):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from scaffolder_jax import distributed
+    from scaffolder_jax.runtime import distributed
 
     distributed.initialize()  # several hosts: join them before anything touches a device
     argv = sys.argv[1:] if argv is None else argv
@@ -272,16 +273,16 @@ def main(argv: list[str] | None = None) -> int:
     setup = run_cli.prepare(experiment, run_argv)
     if setup is None:
         return 2
-    from scaffolder_jax import loop
-    from scaffolder_jax.checkpoint import Checkpointer
-    from scaffolder_jax.logger import Logger
+    from scaffolder_jax.runtime.checkpoint import Checkpointer
+    from scaffolder_jax.runtime.host_loop import process_logdir, train
+    from scaffolder_jax.runtime.logger import Logger
 
     logdir = pathlib.Path(experiment.logdir)
     out = pathlib.Path(options.out) if options.out else logdir
     checkpointer = Checkpointer(logdir / "checkpoints")
     resume_step = checkpointer.latest_step()
     checkpointer.close()
-    logger = Logger(loop.process_logdir(logdir), setup.run.seeds)
+    logger = Logger(process_logdir(logdir), setup.run.seeds)
     if distributed.is_main_process():
         out.mkdir(parents=True, exist_ok=True)
         dropped = drop_recomputed(out / FILE, resume_step)
@@ -290,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"which training recomputes")
     hook = make_hook(setup, options.transitions, out, logger)
     try:
-        loop.train(setup, logdir, logger, after_evaluation=hook)
+        train(setup, logdir, logger, after_evaluation=hook)
         if distributed.is_main_process():
             command = shlex.join(["python", "-m", "experiments.td_lambda", *argv])
             write_outputs(out, f"{experiment.env}, {experiment.size}", command)

@@ -1,13 +1,13 @@
 """The Agent: init, act and update for every method preset.
 
-The interface the training loop (``scaffolder_jax.loop``) relies on, which any agent must offer
+The interface the training loop (``scaffolder_jax.runtime``) relies on, which any agent must offer
 (``tests/fake_agent.py`` is a minimal one):
 
 - ``Agent(config, obs_spec, action_spec)``; everything below must be jittable and vmappable
   over a leading seed axis (pure functions of their arguments, no host side effects).
 - ``has_explore_policy``: a static bool, whether a privileged exploration policy π⁺ exists.
   When it does, the loop alternates π⁺ and π⁻ per env and episode and evaluates both.
-- ``guided`` (optional, False when absent): a static bool for guided observability; the loop
+- ``guided``: a static bool for guided observability; the loop
   then evaluates π⁻ and π⁺ in separate rollouts, since π⁻'s must drop the privileged keys.
 - ``init(key) -> train_state``: every learned quantity as one pytree. The loop keeps it in the
   run state, shards and checkpoints it whole, and hands it to ``act`` and ``update``.

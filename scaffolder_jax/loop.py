@@ -1,19 +1,20 @@
 """DreamerV3 presets on device: collection, replay and updates as jitted scans.
 
-This module holds what the Dreamer presets bring to the shared training loop
-(``scaffolder_jax.training``: host loop, compile orchestration, evaluation, checkpoints and
-the seed axis), as the ``DREAMER`` programs. The shared names are re-exported here, so
-``loop.train``, ``loop.make_train_chunk`` and the rest keep working.
+This module holds what the Dreamer presets bring to the shared training runtime
+(``scaffolder_jax.runtime``: host loop, compile orchestration, evaluation, checkpoints and
+the seed axis), as the ``DREAMER`` programs.
 
-One ``RunState`` pytree holds everything a run changes: the agent's train state, the batched env
-state, the acting carry, the per-env policy flag, the replay, the rng and integer counters.
-Independent seeds are its leading axis on every leaf (``jax.vmap`` over seeds; one seed runs unbatched). On several
-devices (``run.devices``) that axis is sharded over the ``seeds`` axis of a ``jax.sharding.Mesh``
-(``scaffolder_jax.distributed``), optionally each seed's envs and replay over its ``envs`` axis
+One ``DreamerState`` pytree (a ``runtime.config.RunState``) holds everything a run changes:
+the agent's train state, the batched env state, the acting carry, the per-env policy flag, the
+replay, the rng and integer counters. Independent seeds are its leading axis on every leaf
+(``jax.vmap`` over seeds; one seed runs unbatched). On several
+devices (``run.devices``) that axis is sharded over the ``seeds`` axis of a
+``jax.sharding.Mesh`` (``scaffolder_jax.runtime.distributed``), optionally each seed's envs and
+replay over its ``envs`` axis
 (``run.env_devices``); the jitted functions below declare that layout for their inputs and
 outputs, so the state stays sharded from initialisation through every chunk and checkpoint.
 
-One chunk (``make_train_chunk``) is, per seed::
+One chunk (``runtime.chunk.make_train_chunk``) is, per seed::
 
     loop over num_iters iterations (a traced count: one compile serves every chunk length):
         collect: scan over K batched env steps (act with pi+ or pi- per env, insert, env.step)
@@ -31,13 +32,15 @@ env carries a flag ``explore`` (True: pi+ drives its current episode) that flips
 episode ends; even env indices start with pi+. ``expl_until`` forces pi+ everywhere before that
 many env steps. Presets without pi+ collect with pi- only.
 
-The host loop (``train``) only starts the run, logs, evaluates, checkpoints and prints progress
-between chunks; no host sync happens inside a chunk.
+The host loop (``runtime.host_loop.train``) only starts the run, logs, evaluates, checkpoints
+and prints progress between chunks; no host sync happens inside a chunk.
 
 Timing chunks without the CLI (benchmarks)::
 
     setup = make_setup(task, agent, run_config, batch_size, batch_length)
     # or: experiments.run.build(experiments.run.parse_args(["--env=blind_nav", ...]))
+    # with make_prefill, make_train_chunk, full_chunk from runtime.chunk and
+    # init_run_state from runtime.seeds:
     state = make_prefill(setup)(init_run_state(setup))
     chunk = make_train_chunk(setup)
     state, outputs = chunk(state, full_chunk(setup))   # compile + first chunk
@@ -56,21 +59,17 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs_mjx import core
-from scaffolder_jax import distributed
 from scaffolder_jax import replay as replay_lib
-# The shared loop, re-exported: callers and tests address it through this module.
-from scaffolder_jax.training import (  # noqa: F401
-    COUNTERS, POLICIES, RENDER_BATCH, STOP_SIGNALS, ChunkCounts, Compiled, Programs, RunConfig,
-    RunStopped, Setup, StopRequest, _eval_blocks, _eval_rollout, _evaluate_one, _jitted_init,
-    _over_seeds, _replicated, _shapes, _state_jit, _trace_once, _train_chunk,
-    abstract_run_state, check_memory, check_nonfinite, checkpoint_due, chunk_records,
-    compile_run, count_collection, count_update, device_memory_limit, episode_stats, eval_keys,
-    eval_policies, evaluation_line, full_chunk, handle_stop_signals, host_counters,
-    init_run_state, iterations_until, make_evaluate, make_prefill, make_render,
-    make_train_chunk, memory_plan, process_logdir, render_frames, run_evaluation,
-    run_iterations, run_lowerings, seed_keys, seeds_sharding, should_record, state_sharding,
-    train, tree_bytes, zero_counters)
-
+from scaffolder_jax.runtime import distributed
+from scaffolder_jax.runtime.chunk import (
+    count_collection,
+    count_update,
+    episode_stats,
+    run_iterations,
+    zero_counters,
+)
+from scaffolder_jax.runtime.config import ChunkCounts, Programs, RunConfig, Setup
+from scaffolder_jax.runtime.evaluation import eval_blocks
 
 # --------------------------------------------------------------------------------------------
 # Schedule
@@ -122,7 +121,7 @@ def make_schedule(run: RunConfig, batch_size: int, batch_length: int) -> Schedul
 
 
 @struct.dataclass
-class RunState:
+class DreamerState:
     agent: Any                 # the agent's TrainState
     env: core.EnvState         # (num_envs, ...)
     carry: Any                 # the agent's acting carry for num_envs
@@ -142,16 +141,16 @@ def make_setup(task: core.Env, agent, run: RunConfig, batch_size: int,
     mesh = distributed.make_mesh(run.devices, run.env_devices, len(run.seeds), run.num_envs)
     return Setup(task=task, agent=agent, run=run, schedule=schedule,
                  train_env=core.wrap_for_training(task, run.num_envs),
-                 eval_env=core.wrap_for_training(task, run.eval_episodes * _eval_blocks(agent)),
+                 eval_env=core.wrap_for_training(task, run.eval_episodes * eval_blocks(agent)),
                  mesh=mesh, programs=DREAMER)
 
 
 
-def _init_one(setup: Setup, key: jax.Array) -> RunState:
+def _init_one(setup: Setup, key: jax.Array) -> DreamerState:
     agent_key, env_key, rng = jax.random.split(key, 3)
     num_envs = setup.schedule.num_envs
     explores = setup.agent.has_explore_policy
-    return RunState(
+    return DreamerState(
         agent=setup.agent.init(agent_key),
         env=setup.train_env.reset(env_key),
         carry=setup.agent.initial_carry(num_envs),
@@ -177,7 +176,7 @@ def _along_envs(mesh, num_envs: int, env_axis: int, subtree, where: str):
 
 
 
-def _shard_envs(setup: Setup, shapes: RunState, shardings: RunState) -> RunState:
+def _shard_envs(setup: Setup, shapes: DreamerState, shardings: DreamerState) -> DreamerState:
     """The env axis of the envs, acting carry, policy flags (axis 1) and replay steps (axis 2)
     over the mesh's ``envs`` axis (agent, rng and counters stay replicated inside each seed's
     group of devices)."""
@@ -204,7 +203,7 @@ def _transition(setup: Setup, env_state: core.EnvState, action: jax.Array) -> di
 
 
 
-def _advance(setup: Setup, state: RunState, transition: dict, rng: jax.Array) -> RunState:
+def _advance(setup: Setup, state: DreamerState, transition: dict, rng: jax.Array) -> DreamerState:
     """Insert the transition, step the envs, count the env steps."""
     counters = dict(state.counters)
     counters["env_steps"] = counters["env_steps"] + setup.schedule.num_envs
@@ -215,7 +214,7 @@ def _advance(setup: Setup, state: RunState, transition: dict, rng: jax.Array) ->
 
 
 
-def _policy_step(setup: Setup, state: RunState, _) -> tuple[RunState, dict]:
+def _policy_step(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, dict]:
     rng, key = jax.random.split(state.rng)
     env_state, counters = state.env, state.counters
     explores = setup.agent.has_explore_policy
@@ -233,7 +232,7 @@ def _policy_step(setup: Setup, state: RunState, _) -> tuple[RunState, dict]:
 
 
 
-def _random_step(setup: Setup, state: RunState, _) -> tuple[RunState, None]:
+def _random_step(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, None]:
     rng, key = jax.random.split(state.rng)
     action = setup.task.action_spec.sample(key, (setup.schedule.num_envs,))
     counters = dict(state.counters)
@@ -242,7 +241,7 @@ def _random_step(setup: Setup, state: RunState, _) -> tuple[RunState, None]:
     return _advance(setup, state, _transition(setup, state.env, action), rng), None
 
 
-def _prefill_one(setup: Setup, state: RunState) -> RunState:
+def _prefill_one(setup: Setup, state: DreamerState) -> DreamerState:
     step = functools.partial(_random_step, setup)
     state, _ = jax.lax.scan(step, state, None, length=setup.schedule.prefill_steps)
     return state
@@ -255,7 +254,7 @@ def _prefill_one(setup: Setup, state: RunState) -> RunState:
 
 
 
-def _update_step(setup: Setup, state: RunState, _) -> tuple[RunState, dict]:
+def _update_step(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, dict]:
     rng, sample_key, update_key = jax.random.split(state.rng, 3)
     schedule = setup.schedule
     batch = replay_lib.sample(state.replay, sample_key, schedule.batch_size,
@@ -268,7 +267,7 @@ def _update_step(setup: Setup, state: RunState, _) -> tuple[RunState, dict]:
 
 
 
-def _iteration(setup: Setup, state: RunState, _) -> tuple[RunState, tuple[dict, dict]]:
+def _iteration(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, tuple[dict, dict]]:
     """K collection steps then U updates; episode stats and update metrics summed."""
     schedule = setup.schedule
     state, stats = jax.lax.scan(functools.partial(_policy_step, setup), state, None,
@@ -279,8 +278,9 @@ def _iteration(setup: Setup, state: RunState, _) -> tuple[RunState, tuple[dict, 
 
 
 
-def _chunk_one(setup: Setup, state: RunState, num_iters: jax.Array) -> tuple[RunState, dict]:
-    """``num_iters`` iterations (``training.run_iterations``)."""
+def _chunk_one(setup: Setup, state: DreamerState,
+               num_iters: jax.Array) -> tuple[DreamerState, dict]:
+    """``num_iters`` iterations (``runtime.chunk.run_iterations``)."""
     return run_iterations(functools.partial(_iteration, setup), state, num_iters,
                           setup.schedule.updates_per_iter)
 

@@ -1,6 +1,6 @@
 """AAC and RMA+ as programs of the shared training loop: PPO's collection and update on device.
 
-One iteration, per seed, is one jitted body (``training.run_iterations`` loops over them)::
+One iteration, per seed, is one jitted body (``runtime.chunk.run_iterations`` loops over them)::
 
     collect: scan over rollout_length batched env steps (observe, act, env.step)
     learn:   update the running statistics, recompute values and log-probabilities, GAE,
@@ -11,7 +11,7 @@ RMA+ runs the same iteration as PPO with the teacher π(o⁻, μ(sim_state)) unt
 and φ regresses μ(sim_state) (MSE, μ frozen: its output is the target with stopped gradients).
 The stage is part of the agent's state (``TrainState.stage``), so it is checkpointed and a
 resumed run continues the stage it was in. Everything around the chunk (seeds, compiles,
-evaluation of the deployed policy, checkpoints, signals, logs) is ``scaffolder_jax.training``.
+evaluation of the deployed policy, checkpoints, signals, logs) is ``scaffolder_jax.runtime``.
 
 Episodes the RMA+ teacher collects are counted under the ``explore`` policy (it reads the
 simulator state, which the deployed policy never sees), the student's and AAC's under
@@ -30,11 +30,17 @@ import optax
 from flax import struct
 
 from envs_mjx import core
-from scaffolder_jax import distributed
 from scaffolder_jax import ppo
-from scaffolder_jax.training import (ChunkCounts, Programs, RunConfig, Setup, count_collection,
-                                     count_update, episode_stats, max_over_seeds, run_iterations,
-                                     zero_counters)
+from scaffolder_jax.runtime import distributed
+from scaffolder_jax.runtime.chunk import (
+    count_collection,
+    count_update,
+    episode_stats,
+    run_iterations,
+    zero_counters,
+)
+from scaffolder_jax.runtime.config import ChunkCounts, Programs, RunConfig, Setup
+from scaffolder_jax.runtime.seeds import max_over_seeds
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient
@@ -70,7 +76,12 @@ class PPOState:
     env: core.EnvState         # (num_envs, ...)
     carry: Any                 # the acting carry for num_envs
     rng: jax.Array
-    counters: dict             # int32 scalars, training.COUNTERS
+    counters: dict             # int32 scalars, runtime.config.COUNTERS
+
+    @property
+    def replay(self) -> None:
+        """PPO keeps no replay: its rollout lives inside one iteration."""
+        return None
 
 
 def sim_state_size(task: core.Env) -> int:

@@ -30,13 +30,17 @@ import jax.numpy as jnp
 from envs_mjx import core
 from scaffolder_jax import dists
 from scaffolder_jax.behavior import lambda_returns
-from scaffolder_jax.imagine import (imagine, imagine_noise_shapes, imagine_nested,
-                                    nested_noise_shapes)
+from scaffolder_jax.imagine import (
+    imagine,
+    imagine_nested,
+    imagine_noise_shapes,
+    nested_noise_shapes,
+)
 
 f32 = jnp.float32
 
 # Folded into each seed's key (then the env step is): the analysis draws numbers of its own,
-# apart from training's and evaluation's (loop.eval_keys folds in 0x5EED).
+# apart from training's and evaluation's (eval_keys folds in 0x5EED).
 ANALYSIS_TAG = 0x7D1C
 ESTIMATES = ("scaffolded", "target")
 

@@ -79,6 +79,8 @@ class FakeTrainState:
 
 
 class FakeAgent:
+    guided = False
+
     def __init__(self, config: FakeAgentConfig, obs_spec: core.ObsSpec,
                  action_spec: core.ActionSpec):
         self.config = config

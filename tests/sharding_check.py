@@ -2,7 +2,7 @@
 before jax starts: ``--xla_force_host_platform_device_count``) gives several CPU devices.
 
     python -m tests.sharding_check agent OUT      # real agent, 4 seeds: 1 device vs 4 devices
-    python -m tests.sharding_check fake OUT       # FakeAgent through loop.train with seeds and
+    python -m tests.sharding_check fake OUT       # FakeAgent through train with seeds and
                                                   # envs sharded; restored on another layout
     python -m tests.sharding_check multihost OUT  # one process of a jax.distributed run
 
@@ -59,28 +59,35 @@ def write(out: pathlib.Path, mode: str, arrays: dict, facts: dict) -> None:
 def two_chunks(setup, checkpoint_dir=None):
     """init, prefill, two smallest chunks; with ``checkpoint_dir`` a checkpoint after the first
     chunk. Returns (states on device after init and after chunk 2, host copies, outputs)."""
-    from scaffolder_jax import loop
-    from scaffolder_jax.checkpoint import Checkpointer
+    from scaffolder_jax.runtime.checkpoint import Checkpointer
+    from scaffolder_jax.runtime.chunk import (
+        full_chunk,
+        host_counters,
+        make_prefill,
+        make_train_chunk,
+    )
+    from scaffolder_jax.runtime.seeds import init_run_state
 
-    chunk = loop.make_train_chunk(setup)
-    initial = loop.init_run_state(setup)
+    chunk = make_train_chunk(setup)
+    initial = init_run_state(setup)
     initial_shardings = describe(initial)
-    state = loop.make_prefill(setup)(initial)
-    state, first = chunk(state, loop.full_chunk(setup))
+    state = make_prefill(setup)(initial)
+    state, first = chunk(state, full_chunk(setup))
     after_first = jax.device_get(state)
     if checkpoint_dir is not None:
         checkpointer = Checkpointer(checkpoint_dir)
-        checkpointer.save(int(loop.host_counters(state)["env_steps"][0]), state)
+        checkpointer.save(int(host_counters(state)["env_steps"][0]), state)
         checkpointer.close()
-    state, second = chunk(state, loop.full_chunk(setup))
+    state, second = chunk(state, full_chunk(setup))
     return {"chunk": chunk, "state": state, "initial_shardings": initial_shardings,
             "after_first": after_first, "outputs": (first, second)}
 
 
 def agent_mode(out: pathlib.Path) -> None:
     from experiments import run as cli
-    from scaffolder_jax import loop
-    from scaffolder_jax.checkpoint import Checkpointer
+    from scaffolder_jax.runtime.checkpoint import Checkpointer
+    from scaffolder_jax.runtime.chunk import full_chunk
+    from scaffolder_jax.runtime.seeds import abstract_run_state
 
     one = cli.build(cli.parse_args(AGENT_ARGS + ["--devices=1"]))
     four = cli.build(cli.parse_args(AGENT_ARGS))        # default: all visible devices
@@ -96,16 +103,16 @@ def agent_mode(out: pathlib.Path) -> None:
              "initial": sharded["initial_shardings"], "final": describe(sharded["state"]),
              "outputs": describe(second), "abstract": {
                  jax.tree_util.keystr(p): str(x.sharding) for p, x in
-                 jax.tree_util.tree_flatten_with_path(loop.abstract_run_state(four))[0][:3]}}
+                 jax.tree_util.tree_flatten_with_path(abstract_run_state(four))[0][:3]}}
     del sharded["state"]
 
     # Restore the sharded checkpoint sharded, continue one chunk; and onto one device.
     checkpointer = Checkpointer(out / "ckpt")
-    restored = checkpointer.restore(loop.abstract_run_state(four))
+    restored = checkpointer.restore(abstract_run_state(four))
     facts["restored"] = describe(restored)
-    restored, again = sharded["chunk"](restored, loop.full_chunk(four))
+    restored, again = sharded["chunk"](restored, full_chunk(four))
     arrays.update({**flat(again, "restored/out"), **flat(restored, "restored/state")})
-    on_one = checkpointer.restore(loop.abstract_run_state(one))
+    on_one = checkpointer.restore(abstract_run_state(one))
     facts["restored_on_one"] = sorted({type(x.sharding).__name__
                                        for x in jax.tree.leaves(on_one)})
     arrays.update(flat(on_one, "restored_on_one/state"))
@@ -128,16 +135,17 @@ def cli_error(cli, argv) -> tuple[int, str]:
 
 
 # --------------------------------------------------------------------------------------------
-# The fake agent through loop.train: env sharding, resume on another layout
+# The fake agent through train: env sharding, resume on another layout
 # --------------------------------------------------------------------------------------------
 
 
 def fake_setup(steps: int, devices: int, env_devices: int):
     from scaffolder_jax import loop
+    from scaffolder_jax.runtime.config import RunConfig
     from tests.fake_agent import FakeAgent, FakeAgentConfig, TinyEnv
 
     env, config = TinyEnv(), FakeAgentConfig()
-    run = loop.RunConfig(steps=steps, num_envs=4, train_ratio=4, replay_size=32,
+    run = RunConfig(steps=steps, num_envs=4, train_ratio=4, replay_size=32,
                          eval_every=10**9, eval_episodes=2, chunk_steps=8, seeds=(0, 1),
                          save_every=1e9, video=False, devices=devices,
                          env_devices=env_devices)
@@ -151,24 +159,31 @@ def fake_budget(chunks: int) -> int:
 
 
 def fake_mode(out: pathlib.Path) -> None:
-    """``loop.train`` for 2 chunks with the seeds and envs sharded over 4 devices (2 x 2); the
+    """``train`` for 2 chunks with the seeds and envs sharded over 4 devices (2 x 2); the
     same 2 chunks on one device from the loop's functions as the reference; the run's
     checkpoint restored with the seeds over 2 devices and the envs unsplit."""
-    from scaffolder_jax import loop
-    from scaffolder_jax.checkpoint import Checkpointer
+    from scaffolder_jax.runtime.checkpoint import Checkpointer
+    from scaffolder_jax.runtime.chunk import (
+        full_chunk,
+        host_counters,
+        make_prefill,
+        make_train_chunk,
+    )
+    from scaffolder_jax.runtime.host_loop import chunk_records, train
+    from scaffolder_jax.runtime.seeds import abstract_run_state, init_run_state
 
-    split = loop.train(fake_setup(fake_budget(2), 4, 2), out / "split")
+    split = train(fake_setup(fake_budget(2), 4, 2), out / "split")
     facts = {"split": describe(split), "budget": fake_budget(2)}
     one = fake_setup(fake_budget(2), 1, 1)
-    chunk = loop.make_train_chunk(one)
-    straight = loop.make_prefill(one)(loop.init_run_state(one))
+    chunk = make_train_chunk(one)
+    straight = make_prefill(one)(init_run_state(one))
     records = []
     for _ in range(2):
-        straight, outputs = chunk(straight, loop.full_chunk(one))
-        records += loop.chunk_records(outputs, loop.host_counters(straight))
+        straight, outputs = chunk(straight, full_chunk(one))
+        records += chunk_records(outputs, host_counters(straight))
     facts["one_records"] = records
     checkpointer = Checkpointer(out / "split" / "checkpoints")
-    restored = checkpointer.restore(loop.abstract_run_state(fake_setup(fake_budget(2), 2, 1)))
+    restored = checkpointer.restore(abstract_run_state(fake_setup(fake_budget(2), 2, 1)))
     checkpointer.close()
     facts["restored"] = describe(restored)
     write(out, "fake", {**flat(straight, "one/state"), **flat(split, "split/state"),
@@ -181,7 +196,7 @@ def fake_mode(out: pathlib.Path) -> None:
 
 
 def multihost_mode(out: pathlib.Path) -> None:
-    from scaffolder_jax import distributed
+    from scaffolder_jax.runtime import distributed
 
     started = distributed.initialize()
     mesh = distributed.make_mesh(0, 1, num_seeds=4, num_envs=2)

@@ -13,11 +13,12 @@ from benchmarks import common, host_loop, rssm_step
 from scaffolder_jax import config as config_lib
 from scaffolder_jax import loop
 from scaffolder_jax.agent import fuses_actor_steps
+from scaffolder_jax.runtime.config import RunConfig
 from tests.fake_agent import FakeAgent, FakeAgentConfig, TinyEnv
 
 ENV = TinyEnv()
 # 3 envs, ratio 4, B*T = 8: 3 * 4 / 8 = 3/2 -> K = 2 batched steps and U = 3 updates.
-RUN = loop.RunConfig(steps=10**6, num_envs=3, train_ratio=4, replay_size=60, eval_every=10**9,
+RUN = RunConfig(steps=10**6, num_envs=3, train_ratio=4, replay_size=60, eval_every=10**9,
                      eval_episodes=3, chunk_steps=24, seeds=(0,), save_every=1e9)
 
 

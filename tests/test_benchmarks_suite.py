@@ -85,7 +85,7 @@ def test_throughput_record(quick):
     # own thread from the end of its lowering, so the wall time covers, for every program, the
     # lowerings up to its own plus its compile; it is part of the time to the first step.
     parts = record["compile_parts_s"]
-    names = ("chunk", "init", "evaluate", "prefill")   # loop.run_lowerings' order
+    names = ("chunk", "init", "evaluate", "prefill")   # run_lowerings' order
     assert set(parts) == {"wall", *names, *(f"lower_{name}" for name in names)}
     assert [k.removeprefix("lower_") for k in parts if k.startswith("lower_")] == list(names)
     for index, name in enumerate(names):

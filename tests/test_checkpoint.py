@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from scaffolder_jax.checkpoint import Checkpointer, with_empty_arrays, without_empty_arrays
+from scaffolder_jax.runtime.checkpoint import Checkpointer, with_empty_arrays, without_empty_arrays
 
 
 @flax.struct.dataclass

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from experiments import run as cli
-from scaffolder_jax.logger import read_jsonl
+from scaffolder_jax.runtime.logger import read_jsonl
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
 # debug: 2 envs, B*T = 4*8 = 32 -> prefill 7 + 16 = 23 batched steps (46 env steps); a chunk is

@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from experiments import compare
-from scaffolder_jax.logger import standard_error
+from scaffolder_jax.runtime.logger import standard_error
 
 SEEDS = (0, 1, 2)
 # method -> step -> per-seed scores (None: that seed has not reached the step)

@@ -7,7 +7,7 @@ pays. The last test is a regression guard on a real task: the privileged Dreamer
 solving a small blind_nav.
 
 Every run is one seed at the ``debug`` size in float32 (``--configs=debug``), trained by
-``scaffolder_jax.loop.train`` exactly as ``python -m experiments.run`` would; the analytic
+``scaffolder_jax.runtime.host_loop.train`` exactly as ``python -m experiments.run`` would; the analytic
 answers and the budgets are stated beside each test. Each run is a module-scoped fixture, built
 once and read by every test that needs it; the explicit xdist groups split the runs over the
 two CI workers.
@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 from experiments import run as run_cli
-from scaffolder_jax import loop
 from scaffolder_jax.behavior import TARGET_STATE, named_state, state_input
+from scaffolder_jax.runtime import host_loop
 
 EVAL_EPISODES = 64          # behind every success rate below
 PROBE_STEPS = 3_000         # env steps (= updates at the debug train ratio) per probe run
@@ -51,7 +51,7 @@ def train(logdir, env: str, method: str, steps: int, *overrides: str):
         f"--eval_every={steps}", f"--run.eval_episodes={EVAL_EPISODES}", "--run.video=false",
         "--run.chunk_steps=1024", f"--logdir={logdir}", *overrides])
     setup = run_cli.build(experiment)
-    state = loop.train(setup, logdir)
+    state = host_loop.train(setup, logdir)
     records = [json.loads(line) for line in (logdir / "scores.jsonl").read_text().splitlines()]
     last = max(record["step"] for record in records)
     scores = {r["policy"]: r for r in records if r["step"] == last}

@@ -5,7 +5,7 @@ import struct
 
 from tensorboardX.proto import event_pb2
 
-from scaffolder_jax.logger import Logger, read_jsonl
+from scaffolder_jax.runtime.logger import Logger, read_jsonl
 
 
 def read_events(path) -> list:

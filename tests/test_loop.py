@@ -12,8 +12,14 @@ import numpy as np
 import pytest
 
 from experiments import run as cli
-from scaffolder_jax import loop, training
-from scaffolder_jax.checkpoint import Checkpointer
+from scaffolder_jax import loop
+from scaffolder_jax.runtime import evaluation
+from scaffolder_jax.runtime.checkpoint import Checkpointer
+from scaffolder_jax.runtime.chunk import full_chunk, host_counters, make_prefill, make_train_chunk
+from scaffolder_jax.runtime.config import COUNTERS, RunConfig
+from scaffolder_jax.runtime.evaluation import evaluate_one
+from scaffolder_jax.runtime.host_loop import chunk_records
+from scaffolder_jax.runtime.seeds import abstract_run_state, init_run_state, over_seeds
 
 NUM_CHUNKS = 4
 ARGS = ["--env=blind_nav", "--configs=debug", "--steps=100000", "--seeds=2",
@@ -27,12 +33,12 @@ def setup():
 
 @pytest.fixture(scope="module")
 def compiled(setup):
-    return loop.make_prefill(setup), loop.make_train_chunk(setup)
+    return make_prefill(setup), make_train_chunk(setup)
 
 
 def fresh_prefilled(setup, compiled):
     prefill, _ = compiled
-    return prefill(loop.init_run_state(setup))
+    return prefill(init_run_state(setup))
 
 
 @pytest.fixture(scope="module")
@@ -40,17 +46,17 @@ def straight_run(setup, compiled):
     """NUM_CHUNKS chunks from a fresh prefilled state: (states after each chunk, outputs)."""
     _, chunk = compiled
     state = fresh_prefilled(setup, compiled)
-    after_prefill = loop.host_counters(state)
+    after_prefill = host_counters(state)
     outputs = []
     for _ in range(NUM_CHUNKS):
-        state, out = chunk(state, loop.full_chunk(setup))
+        state, out = chunk(state, full_chunk(setup))
         outputs.append(jax.device_get(out))
     return after_prefill, jax.device_get(state), outputs
 
 
 def test_schedule_follows_the_spec_examples():
     def schedule(ratio, envs, batch=16, length=64):
-        run = loop.RunConfig(train_ratio=ratio, num_envs=envs, chunk_steps=4096)
+        run = RunConfig(train_ratio=ratio, num_envs=envs, chunk_steps=4096)
         return loop.make_schedule(run, batch, length)
 
     assert (schedule(512, 4).steps_per_iter, schedule(512, 4).updates_per_iter) == (1, 2)
@@ -65,7 +71,7 @@ def test_schedule_follows_the_spec_examples():
     with pytest.raises(ValueError, match="train_ratio"):
         schedule(0, 4)
     with pytest.raises(ValueError, match="prefill needs"):
-        loop.make_schedule(loop.RunConfig(replay_size=100, num_envs=4), 16, 64)
+        loop.make_schedule(RunConfig(replay_size=100, num_envs=4), 16, 64)
 
 
 def test_counters_and_realised_train_ratio_are_exact(setup, straight_run):
@@ -136,14 +142,14 @@ def test_seed_axis_leads_every_leaf_and_seeds_differ(straight_run):
 
 def test_a_single_seed_runs_unbatched_and_several_under_vmap():
     def reduced_shapes(seeds):
-        fn = loop._over_seeds(lambda x, scale: jnp.sum(x) * scale, in_axes=(0, None))
+        fn = over_seeds(lambda x, scale: jnp.sum(x) * scale, in_axes=(0, None))
         jaxpr = jax.make_jaxpr(fn)(jnp.ones((seeds, 3)), 2.0)
         return [eqn.invars[0].aval.shape for eqn in jaxpr.eqns if eqn.primitive.name ==
                 "reduce_sum"]
 
     assert reduced_shapes(1) == [(3,)]       # one seed: the function sees that seed's slice
     assert reduced_shapes(2) == [(2, 3)]     # several: vmap batches it
-    fn = loop._over_seeds(lambda x, scale: (jnp.sum(x) * scale, {"x": x}), in_axes=(0, None))
+    fn = over_seeds(lambda x, scale: (jnp.sum(x) * scale, {"x": x}), in_axes=(0, None))
     for seeds in (1, 2):
         x = jnp.arange(seeds * 3.0).reshape(seeds, 3)
         total, tree = fn(x, 2.0)
@@ -152,17 +158,17 @@ def test_a_single_seed_runs_unbatched_and_several_under_vmap():
 
 
 def test_one_seed_alone_trains_as_that_seed_among_two(straight_run):
-    """Seed 0 alone (unbatched programs, loop._over_seeds) against seed 0 of the two-seed run
+    """Seed 0 alone (unbatched programs, over_seeds) against seed 0 of the two-seed run
     (vmapped): the same transitions and counters exactly, the same parameters to float
     rounding. Bit-identity across seed counts never held: XLA orders the reductions of batched
     and unbatched matmuls differently (with vmap at one seed too, 119 of 194 leaves differed
     in their last bits after 4 chunks)."""
     alone = cli.build(cli.parse_args([arg for arg in ARGS if not arg.startswith("--seeds")] +
                                      ["--seeds=1"]))
-    state = loop.make_prefill(alone)(loop.init_run_state(alone))
-    chunk = loop.make_train_chunk(alone)
+    state = make_prefill(alone)(init_run_state(alone))
+    chunk = make_train_chunk(alone)
     for _ in range(NUM_CHUNKS):
-        state, _ = chunk(state, loop.full_chunk(alone))
+        state, _ = chunk(state, full_chunk(alone))
     _, two_seeds, _ = straight_run
     state = jax.device_get(state)
     for part in ("replay", "counters", "env", "explore"):
@@ -183,7 +189,7 @@ def test_chunk_outputs_carry_agent_metrics_and_episode_stats(straight_run):
     assert any(k.startswith("loss/") for k in out)
     assert "nonfinite" in out and np.all(out["nonfinite"] == 0)
     assert all(np.all(np.isfinite(v)) for v in out.values())
-    records = loop.chunk_records(out, {k: np.zeros(2, int) for k in loop.COUNTERS})
+    records = chunk_records(out, {k: np.zeros(2, int) for k in COUNTERS})
     assert len(records) == 2 and "train/explore/episodes" in records[0]
 
 
@@ -192,16 +198,16 @@ def test_resume_from_a_checkpoint_is_bit_identical(setup, compiled, straight_run
     _, chunk = compiled
     state = fresh_prefilled(setup, compiled)
     for _ in range(NUM_CHUNKS // 2):
-        state, _ = chunk(state, loop.full_chunk(setup))
+        state, _ = chunk(state, full_chunk(setup))
     checkpointer = Checkpointer(tmp_path / "ckpt")
-    step = int(loop.host_counters(state)["env_steps"][0])
+    step = int(host_counters(state)["env_steps"][0])
     checkpointer.save(step, state)
     del state
-    state = checkpointer.restore(loop.abstract_run_state(setup))
+    state = checkpointer.restore(abstract_run_state(setup))
     assert checkpointer.latest_step() == step
     outputs = []
     for _ in range(NUM_CHUNKS - NUM_CHUNKS // 2):
-        state, out = chunk(state, loop.full_chunk(setup))
+        state, out = chunk(state, full_chunk(setup))
         outputs.append(jax.device_get(out))
     for resumed, straight in zip(outputs, straight_outputs[NUM_CHUNKS // 2:]):
         for key in straight:
@@ -226,8 +232,8 @@ def test_the_chunk_traces_one_iteration_once(setup, monkeypatch):
         return traced(*args)
 
     monkeypatch.setattr(loop, "_iteration", counting)
-    lowered = loop.make_train_chunk(setup).lower(loop.abstract_run_state(setup),
-                                                 loop.full_chunk(setup))
+    lowered = make_train_chunk(setup).lower(abstract_run_state(setup),
+                                                 full_chunk(setup))
     assert len(calls) == 1 and "while" in lowered.as_text()
 
 
@@ -241,8 +247,8 @@ def test_evaluation_runs_both_policies_in_one_rollout(setup, monkeypatch):
         ids = jnp.arange(setup_.eval_env.batch_shape[0], dtype=jnp.float32)
         return {"score": ids, "return": ids + 100, "length": ids}, ("frames", "visible")
 
-    monkeypatch.setattr(training, "_eval_rollout", rollout)
-    results, _ = loop._evaluate_one(setup, None, jax.random.key(0), 0)
+    monkeypatch.setattr(evaluation, "eval_rollout", rollout)
+    results, _ = evaluate_one(setup, None, jax.random.key(0), 0)
     episodes = setup.run.eval_episodes
     np.testing.assert_array_equal(seen["policy"], [False] * episodes + [True] * episodes)
     np.testing.assert_array_equal(results["target"]["score"], np.arange(episodes))
@@ -257,10 +263,10 @@ def test_evaluation_returns_frames_only_when_recording(setup, monkeypatch):
     render, so recording is switched on by hand: the rollout only records states.)"""
 
     def frames_of(record):
-        monkeypatch.setattr(training, "should_record", lambda _: record)
+        monkeypatch.setattr(evaluation, "should_record", lambda _: record)
         agent_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
-                                   loop.abstract_run_state(setup).agent)  # one seed
-        _, frames = jax.eval_shape(functools.partial(loop._evaluate_one, setup), agent_state,
+                                   abstract_run_state(setup).agent)  # one seed
+        _, frames = jax.eval_shape(functools.partial(evaluate_one, setup), agent_state,
                                    jax.random.key(0), 0)
         return frames
 

@@ -16,14 +16,16 @@ import jax
 import numpy as np
 import pytest
 
-from scaffolder_jax import loop, training
-from scaffolder_jax.checkpoint import Checkpointer
-from scaffolder_jax.logger import Logger, read_jsonl
+from scaffolder_jax import loop
+from scaffolder_jax.runtime import chunk, compilation, host_loop, seeds
+from scaffolder_jax.runtime.checkpoint import Checkpointer
+from scaffolder_jax.runtime.config import RunConfig
+from scaffolder_jax.runtime.logger import Logger, read_jsonl
 from tests.fake_agent import FakeAgent, FakeAgentConfig, TinyEnv
 
 ENV = TinyEnv()
 # 3 envs, ratio 4, B*T = 8: 3 * 4 / 8 = 3/2 -> K = 2 batched steps and U = 3 updates.
-RUN = loop.RunConfig(steps=10**6, num_envs=3, train_ratio=4, replay_size=60, eval_every=10**9,
+RUN = RunConfig(steps=10**6, num_envs=3, train_ratio=4, replay_size=60, eval_every=10**9,
                      eval_episodes=3, chunk_steps=24, seeds=(0, 1), save_every=1e9)
 
 
@@ -47,9 +49,9 @@ def host_runs(tmp_path_factory):
     """A 4-chunk run, and a 2-chunk run resumed by the same call with a 4-chunk budget."""
     root = tmp_path_factory.mktemp("host")
     eval_every = budget(2)  # evaluations at 0, after chunk 2 and at the end (chunk 4)
-    straight = loop.train(make_setup(steps=budget(4), eval_every=eval_every), root / "straight")
-    loop.train(make_setup(steps=budget(2), eval_every=eval_every), root / "resumed")
-    resumed = loop.train(make_setup(steps=budget(4), eval_every=eval_every), root / "resumed")
+    straight = host_loop.train(make_setup(steps=budget(4), eval_every=eval_every), root / "straight")
+    host_loop.train(make_setup(steps=budget(2), eval_every=eval_every), root / "resumed")
+    resumed = host_loop.train(make_setup(steps=budget(4), eval_every=eval_every), root / "resumed")
     return root, jax.device_get(straight), jax.device_get(resumed)
 
 
@@ -70,7 +72,7 @@ def test_train_resumes_bit_identically(host_runs):
 def test_rerunning_a_complete_run_does_nothing(host_runs, capsys):
     root, _, _ = host_runs
     before = (root / "straight" / "metrics.jsonl").read_text()
-    assert loop.train(make_setup(steps=budget(4)), root / "straight") is None
+    assert host_loop.train(make_setup(steps=budget(4)), root / "straight") is None
     assert "already complete" in capsys.readouterr().out
     assert (root / "straight" / "metrics.jsonl").read_text() == before
 
@@ -83,7 +85,7 @@ def test_resume_drops_log_lines_written_after_the_checkpoint(host_runs, tmp_path
     shutil.copytree(root / "resumed", run_dir)
     # Pretend the run was killed after logging chunk 4 but before its checkpoint.
     shutil.rmtree(run_dir / "checkpoints" / str(budget(4)))
-    loop.train(make_setup(steps=budget(4), eval_every=budget(2)), run_dir)
+    host_loop.train(make_setup(steps=budget(4), eval_every=budget(2)), run_dir)
     assert (strip_perf(read_jsonl(run_dir / "metrics.jsonl"))
             == strip_perf(read_jsonl(root / "resumed" / "metrics.jsonl")))
     assert read_jsonl(run_dir / "scores.jsonl") == read_jsonl(root / "resumed" / "scores.jsonl")
@@ -112,7 +114,7 @@ def test_scores_and_videos_are_written(host_runs):
 
 def test_chunks_shorten_to_hit_evaluation_points_and_the_budget(tmp_path):
     setup = make_setup(steps=budget(2) + 5, eval_every=20)  # > replay_size: same shapes
-    loop.train(setup, tmp_path)
+    host_loop.train(setup, tmp_path)
     per_iter = setup.schedule.steps_per_iter * setup.schedule.num_envs  # 6 env steps
     steps = [r["step"] for r in read_jsonl(tmp_path / "metrics.jsonl")][::2]
     prefill = setup.schedule.prefill_steps * setup.schedule.num_envs
@@ -131,14 +133,14 @@ def test_chunks_shorten_to_hit_evaluation_points_and_the_budget(tmp_path):
 
 def test_a_new_run_compiles_its_initialiser_beside_the_other_programs():
     setup = make_setup()
-    abstract = loop.abstract_run_state(setup)
-    fresh = loop.compile_run(setup, abstract, fresh=True)
+    abstract = seeds.abstract_run_state(setup)
+    fresh = compilation.compile_run(setup, abstract, fresh=True)
     assert {"init", "lower_init"} <= set(fresh.seconds)
-    by_compiled = jax.device_get(loop.init_run_state(setup, init=fresh.init))
-    by_jit = jax.device_get(loop.init_run_state(setup))
+    by_compiled = jax.device_get(seeds.init_run_state(setup, init=fresh.init))
+    by_jit = jax.device_get(seeds.init_run_state(setup))
     for a, b in zip(jax.tree.leaves(by_compiled), jax.tree.leaves(by_jit), strict=True):
         np.testing.assert_array_equal(a, b)
-    resumed = loop.compile_run(setup, abstract)   # a resumed run restores instead
+    resumed = compilation.compile_run(setup, abstract)   # a resumed run restores instead
     assert resumed.init is None and "init" not in resumed.seconds
 
 
@@ -146,7 +148,7 @@ def test_a_new_run_evaluates_and_prefills_while_the_chunk_compiles(tmp_path, mon
     """The chunk's compile is held until the initial evaluation has been logged: a train() that
     waited for every compile before running anything would wait here for the full 60 s."""
     evaluated, seen = threading.Event(), {}
-    plain_lowerings = loop.run_lowerings
+    plain_lowerings = compilation.run_lowerings
 
     class HeldChunk:
         def __init__(self, lowered):
@@ -167,10 +169,10 @@ def test_a_new_run_evaluates_and_prefills_while_the_chunk_compiles(tmp_path, mon
                 evaluated.set()
             super().print(message)
 
-    monkeypatch.setattr(training, "run_lowerings", held_lowerings)
+    monkeypatch.setattr(compilation, "run_lowerings", held_lowerings)
     setup = make_setup(steps=budget(1))
     logger = Watching(tmp_path, setup.run.seeds, tensorboard=False)
-    state = loop.train(setup, tmp_path, logger)
+    state = host_loop.train(setup, tmp_path, logger)
     logger.close()
     assert seen == {"evaluated_first": True}
     counters = jax.device_get(state.counters)
@@ -184,9 +186,9 @@ def forced_explore_nan():
     """pi+ forced by expl_until everywhere, and every update from the 4th on non-finite."""
     setup = make_setup(FakeAgentConfig(nonfinite_from=3), steps=10**6, expl_until=10**6,
                        max_nonfinite_streak=5)
-    state = loop.make_prefill(setup)(loop.init_run_state(setup))
-    state, _ = loop.make_train_chunk(setup)(state, loop.full_chunk(setup))
-    return setup, loop.host_counters(state), jax.device_get(state)
+    state = chunk.make_prefill(setup)(seeds.init_run_state(setup))
+    state, _ = chunk.make_train_chunk(setup)(state, chunk.full_chunk(setup))
+    return setup, chunk.host_counters(state), jax.device_get(state)
 
 
 def test_expl_until_forces_the_exploration_policy(forced_explore_nan):
@@ -209,33 +211,33 @@ def test_nonfinite_updates_are_counted_and_stop_the_run(forced_explore_nan):
             self.last = message
 
     with pytest.raises(FloatingPointError, match="9 consecutive non-finite"):
-        loop.check_nonfinite(counters, setup.run, Quiet())
+        host_loop.check_nonfinite(counters, setup.run, Quiet())
     never = dataclasses.replace(setup.run, max_nonfinite_streak=0)
     quiet = Quiet()
-    loop.check_nonfinite(counters, never, quiet, previous_total=counters["nonfinite"])
+    host_loop.check_nonfinite(counters, never, quiet, previous_total=counters["nonfinite"])
     assert not hasattr(quiet, "last")  # nothing new: nothing reported
-    loop.check_nonfinite(counters, never, quiet, previous_total=[0, 0])
+    host_loop.check_nonfinite(counters, never, quiet, previous_total=[0, 0])
     assert "non-finite updates so far per seed: [9, 9]" in quiet.last
 
 
 def test_memory_check_names_the_bytes_needed():
     setup = make_setup(steps=10**6)
-    abstract = loop.abstract_run_state(setup)
-    plan = loop.memory_plan(abstract)
+    abstract = seeds.abstract_run_state(setup)
+    plan = compilation.memory_plan(abstract)
     schedule = setup.schedule
     from scaffolder_jax import replay
 
     per_step = replay.bytes_per_step(ENV.obs_spec, ENV.action_spec)
     assert plan["replay"] == 2 * schedule.capacity * schedule.num_envs * per_step + 2 * 2 * 4
-    loop.check_memory(plan, None)
-    loop.check_memory(plan, 10 * plan["total"])
+    compilation.check_memory(plan, None)
+    compilation.check_memory(plan, 10 * plan["total"])
     with pytest.raises(MemoryError, match=f"{plan['total']:,} bytes"):
-        loop.check_memory(plan, plan["total"])
+        compilation.check_memory(plan, plan["total"])
 
 
 SAVER = textwrap.dedent("""
     import sys, numpy as np, jax.numpy as jnp
-    from scaffolder_jax.checkpoint import Checkpointer
+    from scaffolder_jax.runtime.checkpoint import Checkpointer
     checkpointer = Checkpointer(sys.argv[1])
     step = 0
     while True:

@@ -12,9 +12,13 @@ import yaml
 import envs_mjx
 from experiments import run as cli
 from scaffolder_jax import config as config_lib
-from scaffolder_jax import ppo, ppo_loop, training
-from scaffolder_jax.checkpoint import Checkpointer
-from scaffolder_jax.logger import read_jsonl
+from scaffolder_jax import ppo, ppo_loop
+from scaffolder_jax.runtime.checkpoint import Checkpointer
+from scaffolder_jax.runtime.chunk import full_chunk, host_counters, make_train_chunk
+from scaffolder_jax.runtime.config import RunConfig
+from scaffolder_jax.runtime.evaluation import eval_keys, make_evaluate
+from scaffolder_jax.runtime.logger import read_jsonl
+from scaffolder_jax.runtime.seeds import abstract_run_state, init_run_state
 
 # --------------------------------------------------------------------------------------------
 # GAE and the clipped objective
@@ -81,15 +85,15 @@ def probe_run():
     task = envs_mjx.make("probe_cue")
     config = dataclasses.replace(config_lib.make_ppo_config("aac", "debug"), rollout_length=16,
                                  epochs=4, minibatches=4, budget=PROBE_STEPS)
-    run = training.RunConfig(steps=PROBE_STEPS, num_envs=16, seeds=(0, 1), chunk_steps=2048,
+    run = RunConfig(steps=PROBE_STEPS, num_envs=16, seeds=(0, 1), chunk_steps=2048,
                              eval_episodes=64)
     setup = ppo_loop.make_ppo_setup(task, config, run)
-    state = training.init_run_state(setup)
-    chunk = training.make_train_chunk(setup)
-    while int(training.host_counters(state)["env_steps"][0]) < PROBE_STEPS:
-        state, _ = chunk(state, training.full_chunk(setup))
-    keys = np.asarray(training.eval_keys(run.seeds, PROBE_STEPS))
-    results, _ = training.make_evaluate(setup)(state.agent, keys, np.int32(PROBE_STEPS))
+    state = init_run_state(setup)
+    chunk = make_train_chunk(setup)
+    while int(host_counters(state)["env_steps"][0]) < PROBE_STEPS:
+        state, _ = chunk(state, full_chunk(setup))
+    keys = np.asarray(eval_keys(run.seeds, PROBE_STEPS))
+    results, _ = make_evaluate(setup)(state.agent, keys, np.int32(PROBE_STEPS))
     return setup, state, results
 
 
@@ -99,7 +103,7 @@ def test_ppo_follows_the_cue_on_every_seed(probe_run):
     _, state, results = probe_run
     success = np.asarray(results["target"]["score"]).mean(axis=1)
     assert success.shape == (2,) and np.all(success >= 0.95), success
-    counters = training.host_counters(state)
+    counters = host_counters(state)
     np.testing.assert_array_equal(counters["env_steps"], [PROBE_STEPS] * 2)
     np.testing.assert_array_equal(counters["updates"], [PROBE_STEPS // 256 * 16] * 2)
 
@@ -238,12 +242,12 @@ def test_a_resume_in_stage_2_restores_the_stage(rma_run):
     experiment = cli.parse_args(["--env=car_flag", "--method=rma_plus", "--configs=debug",
                                  f"--steps={2 * CLI_STEPS}", f"--logdir={logdir}"])
     setup = cli.build(experiment)
-    step, state = checkpointer.restore_latest(training.abstract_run_state(setup), print)
+    step, state = checkpointer.restore_latest(abstract_run_state(setup), print)
     checkpointer.close()
     assert step == 2 * CLI_STEPS and int(state.agent.stage[0]) == 1
     resumed = [r for r in read_jsonl(logdir / "metrics.jsonl") if r["step"] > CLI_STEPS]
     assert resumed and all(r["adapt/loss"] > 0 and r["ppo/value_loss"] == 0 for r in resumed)
-    counters = training.host_counters(state)
+    counters = host_counters(state)
     assert int(counters["explore_steps"][0]) == TEACHER_UNTIL
 
 

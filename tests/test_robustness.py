@@ -23,9 +23,12 @@ import orbax.checkpoint as ocp
 import pytest
 
 from experiments import run as cli
-from scaffolder_jax import checkpoint as checkpoint_lib
-from scaffolder_jax import loop
-from scaffolder_jax.logger import Logger, read_jsonl, truncate_jsonl
+from scaffolder_jax.runtime import checkpoint as checkpoint_lib
+from scaffolder_jax.runtime import host_loop
+from scaffolder_jax.runtime.config import RunConfig
+from scaffolder_jax.runtime.host_loop import checkpoint_due
+from scaffolder_jax.runtime.logger import Logger, read_jsonl, truncate_jsonl
+from scaffolder_jax.runtime.signals import StopRequest, handle_stop_signals
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
 # debug: 2 envs, a chunk of 32 env steps, a prefill of 46: 430 env steps = prefill + 12 chunks.
@@ -186,7 +189,7 @@ MALFORMED = [
 
 @pytest.mark.parametrize("argv, flag", MALFORMED, ids=[" ".join(a) for a, _ in MALFORMED])
 def test_malformed_input_exits_2_naming_the_flag(argv, flag, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(loop, "train", _must_not_train)
+    monkeypatch.setattr(host_loop, "train", _must_not_train)
     code = _exit_code(lambda: cli.main([*NAV, *argv, f"--logdir={tmp_path / 'run'}"]))
     err = capsys.readouterr().err
     assert code == 2, err
@@ -218,7 +221,7 @@ def test_a_logdir_that_is_a_file_or_unwritable_exits_2(tmp_path, capsys):
 def test_an_incomplete_asset_folder_exits_2_naming_it(damage, tmp_path, capsys, monkeypatch):
     from envs_mjx import assets
 
-    monkeypatch.setattr(loop, "train", _must_not_train)
+    monkeypatch.setattr(host_loop, "train", _must_not_train)
     folder = tmp_path / "assets"
     folder.mkdir()
     if damage == "missing_file":
@@ -272,8 +275,8 @@ def test_a_fresh_start_removes_an_earlier_attempts_logs_and_a_resume_later_video
 
 def test_the_first_signal_asks_for_a_stop_and_the_second_exits_at_once():
     exits, stream = [], open(os.devnull, "w")
-    request = loop.StopRequest(stream, exit_now=exits.append)
-    with loop.handle_stop_signals(request):
+    request = StopRequest(stream, exit_now=exits.append)
+    with handle_stop_signals(request):
         assert signal.getsignal(signal.SIGTERM) is request
         os.kill(os.getpid(), signal.SIGTERM)   # delivered to this (main) thread
         time.sleep(0.01)
@@ -285,11 +288,11 @@ def test_the_first_signal_asks_for_a_stop_and_the_second_exits_at_once():
 
 
 def test_checkpoints_come_after_the_first_chunk_then_by_steps_or_seconds():
-    run = loop.RunConfig(save_every=100.0, save_every_steps=64)
-    assert loop.checkpoint_due(run, 46, None, 0.0, 0.0)          # the first chunk
-    assert not loop.checkpoint_due(run, 100, 70, 0.0, 1.0)       # same 64-step block, 1 s on
-    assert loop.checkpoint_due(run, 142, 110, 0.0, 1.0)          # crossed 128
-    assert loop.checkpoint_due(run, 100, 70, 0.0, 100.0)         # 100 s on
-    never = loop.RunConfig(save_every=0.0, save_every_steps=0)
-    assert not loop.checkpoint_due(never, 10**6, 46, 0.0, 10**6)
-    assert not loop.checkpoint_due(run, 46, 46, 0.0, 10**6)     # nothing new to save
+    run = RunConfig(save_every=100.0, save_every_steps=64)
+    assert checkpoint_due(run, 46, None, 0.0, 0.0)          # the first chunk
+    assert not checkpoint_due(run, 100, 70, 0.0, 1.0)       # same 64-step block, 1 s on
+    assert checkpoint_due(run, 142, 110, 0.0, 1.0)          # crossed 128
+    assert checkpoint_due(run, 100, 70, 0.0, 100.0)         # 100 s on
+    never = RunConfig(save_every=0.0, save_every_steps=0)
+    assert not checkpoint_due(never, 10**6, 46, 0.0, 10**6)
+    assert not checkpoint_due(run, 46, 46, 0.0, 10**6)     # nothing new to save

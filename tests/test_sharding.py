@@ -14,7 +14,7 @@ so the runs happen in one subprocess (tests/sharding_check.py) with
   replay flags, actions) are identical;
 - the sharded checkpoint restores sharded (and the chunk after it is bit-identical to the chunk
   that followed the save) and onto one device (bit-identical values);
-- the fake agent through ``loop.train`` with seeds and envs split over a 2 x 2 mesh matches the
+- the fake agent through ``train`` with seeds and envs split over a 2 x 2 mesh matches the
   one-device reference exactly (its records included), and its checkpoint restores onto another
   layout;
 - the command line refuses device counts that do not fit, naming the numbers;
@@ -31,8 +31,9 @@ import numpy as np
 import pytest
 
 from experiments import run as cli
-from scaffolder_jax import distributed, loop
-from scaffolder_jax.logger import read_jsonl
+from scaffolder_jax.runtime import distributed
+from scaffolder_jax.runtime.logger import read_jsonl
+from scaffolder_jax.runtime.seeds import state_sharding
 
 TOLERANCE = 2e-6
 
@@ -139,7 +140,7 @@ def test_device_counts_that_do_not_fit_exit_2_naming_the_numbers(results):
 
 
 # --------------------------------------------------------------------------------------------
-# The fake agent through loop.train: seeds and envs over a 2 x 2 mesh
+# The fake agent through train: seeds and envs over a 2 x 2 mesh
 # --------------------------------------------------------------------------------------------
 
 
@@ -201,7 +202,7 @@ def test_one_device_needs_no_mesh_and_refuses_more(capsys):
     with pytest.raises(distributed.DeviceLayoutError, match="env_devices=2 must be >= 1 and"):
         distributed.make_mesh(1, 2, num_seeds=1, num_envs=4)
     setup = cli.build(cli.parse_args(["--env=blind_nav", "--configs=debug", "--seeds=3"]))
-    assert setup.mesh is None and loop.state_sharding(setup) is None
+    assert setup.mesh is None and state_sharding(setup) is None
 
 
 @pytest.mark.parametrize("environ, expected", [

@@ -16,9 +16,10 @@ import pytest
 
 from experiments import run as run_cli
 from experiments import td_lambda as command
-from scaffolder_jax import loop, td_lambda
+from scaffolder_jax import td_lambda
 from scaffolder_jax.agent import Agent
 from scaffolder_jax.config import apply_overrides, make_agent_config
+from scaffolder_jax.runtime.seeds import init_run_state
 
 TRANSITIONS = 100
 ARGS = ["--env=blind_nav", "--configs=debug", "--task.grid_size=5", "--task.episode_length=10",
@@ -71,7 +72,7 @@ def test_collection_records_a_full_episode_in_every_env():
 
 def test_untrained_lambda_returns_are_zero_and_the_errors_the_mean_absolute_return(setup):
     analysis = td_lambda.make_analysis(setup.agent, setup.task, TRANSITIONS)
-    agent_states = loop.init_run_state(setup).agent  # the command's state at step 0
+    agent_states = init_run_state(setup).agent  # the command's state at step 0
     out = jax.device_get(analysis(agent_states, td_lambda.analysis_keys((0,), 0)))
     counted, returns = out["counted"][0], out["returns"][0]
     envs, steps = td_lambda.collection_shape(10, TRANSITIONS)

@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
-
 TEMPORARY_MARKER = ".orbax-checkpoint-tmp"   # in the names of orbax's unfinished saves
 
 
