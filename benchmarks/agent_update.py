@@ -27,9 +27,9 @@ import numpy as np
 from benchmarks import common
 from envs_mjx import registry
 from experiments.run import UsageError, apply_dotted
-from scaffolder_jax.agent import Agent
-from scaffolder_jax.config import (AgentConfig, TASK_SETTINGS, apply_overrides, make_agent_config,
-                                   resolve_unroll)
+from scaffolder_jax.dreamer.agent import Agent
+from scaffolder_jax.dreamer.config import (TASK_SETTINGS, AgentConfig, apply_overrides,
+                                           make_agent_config, resolve_unroll)
 
 COLUMNS = ["env", "method", "size", "seeds", "precision", "compile_s", "update_ms",
            "updates_per_s", "act_ms", "peak_mem_gb"]

@@ -45,7 +45,7 @@ import numpy as np
 
 from benchmarks import common
 from experiments import run as run_cli
-from scaffolder_jax import replay as replay_lib
+from scaffolder_jax.dreamer import replay as replay_lib
 from scaffolder_jax.runtime.chunk import full_chunk, host_counters, make_prefill, make_train_chunk
 from scaffolder_jax.runtime.config import Setup
 from scaffolder_jax.runtime.seeds import init_run_state

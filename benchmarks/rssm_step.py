@@ -76,10 +76,11 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks import common, flops
-from scaffolder_jax import config as config_lib
-from scaffolder_jax import rssm as rssm_lib
-from scaffolder_jax.agent import fuses_actor_steps
-from scaffolder_jax.world_model import compute_dtype
+from scaffolder_jax.dreamer import config as config_lib
+from scaffolder_jax.dreamer import rssm as rssm_lib
+from scaffolder_jax.dreamer.agent import fuses_actor_steps
+from scaffolder_jax.dreamer.world_model import compute_dtype
+from scaffolder_jax.sizes import SIZES
 
 f32 = jnp.float32
 DEFAULT_ACTION_SIZE = 20   # the Shadow Hand's actuators (blind_cube, blind_pen)
@@ -286,8 +287,8 @@ def _choices(text: str, valid, what: str, parser) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.rssm_step",
                                      description=__doc__.split("\n")[0])
-    parser.add_argument("--sizes", default=",".join(config_lib.SIZES),
-                        help=f"comma list of {', '.join(config_lib.SIZES)}")
+    parser.add_argument("--sizes", default=",".join(SIZES),
+                        help=f"comma list of {', '.join(SIZES)}")
     parser.add_argument("--methods", default="scaffolder,dreamerv3",
                         help="presets whose floor to report (the RSSM timings are shared)")
     parser.add_argument("--unroll", default="1",
@@ -307,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = build_parser()
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    sizes = _choices(args.sizes, list(config_lib.SIZES), "sizes", parser)
+    sizes = _choices(args.sizes, list(SIZES), "sizes", parser)
     methods = _choices(args.methods, list(config_lib.METHODS), "methods", parser)
     unrolls = _unrolls(args.unroll, parser)
     hoists = _hoists(args.hoist_weight_grads, parser)

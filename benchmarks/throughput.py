@@ -89,7 +89,7 @@ def _block(tree):
 
 def replay_batch_shape(setup, replay, key):
     """Shapes of one seed's replay batch (``replay``, ``key``: that seed's, arrays or shapes)."""
-    from scaffolder_jax import replay as replay_lib
+    from scaffolder_jax.dreamer import replay as replay_lib
 
     return jax.eval_shape(lambda r, k: replay_lib.sample(r, k, setup.schedule.batch_size,
                                                          setup.schedule.batch_length),

@@ -22,6 +22,7 @@ matmul throughput. Records (``bench: update_flops``) go to ``<out>/<date>-<card>
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 
 import jax
@@ -52,7 +53,9 @@ def parse(argv):
 
 def update_pieces(setup) -> dict:
     """GFLOP of one update of one seed and of its pieces (see the module docstring)."""
-    from scaffolder_jax import agent as agent_lib
+    from scaffolder_jax import dists
+    from scaffolder_jax.dreamer.actor_losses import explore_actor_loss, target_actor_loss
+    from scaffolder_jax.dreamer.update import flatten_starts, nest_noise
     from scaffolder_jax.runtime.seeds import abstract_run_state
 
     agent = setup.agent
@@ -62,7 +65,7 @@ def update_pieces(setup) -> dict:
     data = jax.eval_shape(agent.preprocess, batch)
     noise_shapes = agent.update_noise_shapes(*data["is_first"].shape)
     noise = jax.eval_shape(
-        lambda k: agent_lib._nest(agent_lib.dists.uniform_noise(k, noise_shapes)), key)
+        lambda k: nest_noise(dists.uniform_noise(k, noise_shapes)), key)
     terminal = jax.ShapeDtypeStruct((int(np.prod(data["is_terminal"].shape)),),
                                     data["is_terminal"].dtype)
 
@@ -72,7 +75,7 @@ def update_pieces(setup) -> dict:
             models, data, None, [noise["post"], noise["full_post"]])
 
     (_, (aux, _)), _ = jax.eval_shape(world_models, one.agent.params, data, noise)
-    starts = jax.eval_shape(agent_lib._flatten_starts, aux)
+    starts = jax.eval_shape(flatten_starts, aux)
 
     def actor_step(loss, name, noise_key):
         def step(params, starts, terminal, noise, retnorm):
@@ -85,8 +88,9 @@ def update_pieces(setup) -> dict:
     pieces = {
         "update": count_flops(lambda s, b, k: agent.update(s, b, k, 0), one.agent, batch, key),
         "world_models": count_flops(world_models, one.agent.params, data, noise),
-        "actor": actor_step(agent._actor_loss, "actor", "imag"),
-        "explore_actor": (actor_step(agent._full_actor_loss, "full_actor", "full_imag")
+        "actor": actor_step(functools.partial(target_actor_loss, agent), "actor", "imag"),
+        "explore_actor": (actor_step(functools.partial(explore_actor_loss, agent), "full_actor",
+                                      "full_imag")
                           if agent.has_explore_policy else 0.0),
     }
     pieces["rest"] = pieces["update"] - pieces["world_models"] - pieces["actor"] \

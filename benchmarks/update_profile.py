@@ -39,7 +39,7 @@ import jax
 
 from benchmarks import common
 from benchmarks.agent_update import compiled_update
-from scaffolder_jax.agent import UPDATE_PHASES
+from scaffolder_jax.dreamer.update import UPDATE_PHASES
 
 COLUMNS = ["phase", "direction", "ms", "share", "kernels", "matmul_ms"]
 # "  %name = type opcode(...), ..., metadata={op_name="..." ...}": one instruction of HLO text
@@ -101,7 +101,7 @@ def _stats(event) -> dict:
     return {str(name): value for name, value in event.stats}
 
 
-def _leaves(events: list) -> list:
+def kernel_leaves(events: list) -> list:
     """The events of one timeline that contain no other event: a CPU trace nests a while
     loop's body thunks inside the loop's own event, which would count their time twice."""
     ordered = sorted(events, key=lambda e: (e["start_ns"], -e["duration_ns"]))
@@ -145,7 +145,7 @@ def kernel_events(profile) -> list[dict]:
                       for event in line.events if event.duration_ns > 0]
             if not on_device:
                 events = [event for event in events if event["hlo_op"] is not None]
-            kernels.extend(_leaves(events))
+            kernels.extend(kernel_leaves(events))
     return kernels
 
 

@@ -284,7 +284,7 @@ def _box_distance(size, origin, ray):
     return jnp.where(hit, jnp.where(near >= 0, near, far), jnp.inf)
 
 
-_DISTANCE_FNS = (_plane_distance, _sphere_distance, _capsule_distance, _box_distance)
+DISTANCE_FNS = (_plane_distance, _sphere_distance, _capsule_distance, _box_distance)
 
 
 def _nearest(distance: jax.Array, offset: int) -> tuple[jax.Array, jax.Array]:
@@ -325,7 +325,7 @@ def primitive_hits(scene, cam_pos, cam_xmat, dirs_cam):
         else:
             origin = jnp.sum(xmat * (cam_pos - xpos)[:, :, None], axis=1)  # R_geom^T (cam - x)
             ray = _rays_in_geom_frames(dirs_cam, cam_xmat, xmat)
-        distance = _DISTANCE_FNS[kind](scene.size[start:stop], origin, ray)
+        distance = DISTANCE_FNS[kind](scene.size[start:stop], origin, ray)
         distance = jnp.where(scene.visible[start:stop], distance, jnp.inf)
         nearest, index = _nearest(distance, start)
         closer = nearest < best_distance

@@ -50,8 +50,9 @@ import scipy.stats
 import yaml
 
 from envs_mjx import registry
+from experiments import settings
 from experiments.summarize import episodes_by_step, read_jsonl, scores_by_step
-from scaffolder_jax import config as agent_config_lib
+from scaffolder_jax.dreamer import config as agent_config_lib
 from scaffolder_jax.runtime.logger import standard_error
 
 LOW, HIGH = "dreamerv3", "dreamerv3_privileged"  # the normalisation's 0 and 1
@@ -107,12 +108,12 @@ def read_run(logdir: pathlib.Path) -> Run | None:
 
 
 def method_order(name: str) -> tuple[int, str]:
-    methods = agent_config_lib.ALL_METHODS
+    methods = settings.ALL_METHODS
     return (methods.index(name) if name in methods else len(methods), name)
 
 
 def read_runs(runs_dir: pathlib.Path) -> list[Run]:
-    """Every run under ``runs_dir`` that has scores, in ``config.ALL_METHODS`` order."""
+    """Every run under ``runs_dir`` that has scores, in ``settings.ALL_METHODS`` order."""
     if not runs_dir.is_dir():
         return []
     folders = sorted((p for p in runs_dir.iterdir() if p.is_dir()),
@@ -585,7 +586,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--env", required=True, help=f"task ({', '.join(valid_envs())})")
     parser.add_argument("--methods", default="",
                         help="comma-separated methods "
-                             f"({', '.join(agent_config_lib.ALL_METHODS)})")
+                             f"({', '.join(settings.ALL_METHODS)})")
     parser.add_argument("--seeds", help="seeds per method: a count (4) or a list (0,3,7)")
     parser.add_argument("--steps", help="env-step budget of each run (default: the task's)")
     parser.add_argument("--out", type=pathlib.Path,
@@ -609,10 +610,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_methods(text: str) -> list[str]:
     names = list(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
-    unknown = [m for m in names if m not in agent_config_lib.ALL_METHODS]
+    unknown = [m for m in names if m not in settings.ALL_METHODS]
     if unknown:
         raise UsageError(f"--methods: unknown method(s) {', '.join(unknown)}; valid methods: "
-                         f"{', '.join(agent_config_lib.ALL_METHODS)}")
+                         f"{', '.join(settings.ALL_METHODS)}")
     return names
 
 
@@ -624,7 +625,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     if not args.plot_only:
         if not args.methods:
             raise UsageError("--methods: name at least one method; valid methods: "
-                             f"{', '.join(agent_config_lib.ALL_METHODS)}")
+                             f"{', '.join(settings.ALL_METHODS)}")
         if args.seeds is None:
             raise UsageError("--seeds: required unless --plot_only, e.g. --seeds=4")
     for item in passthrough:

@@ -37,9 +37,12 @@ from typing import Any
 import yaml
 
 from envs_mjx import registry
-from scaffolder_jax import config as agent_config_lib
+from experiments import settings
+from scaffolder_jax.dreamer import config as agent_config_lib
+from scaffolder_jax.ppo import config as ppo_config_lib
 from scaffolder_jax.runtime import checkpoint as checkpoint_lib
 from scaffolder_jax.runtime.config import RunConfig
+from scaffolder_jax.sizes import SIZES
 
 # Named config blocks: top-level keys ("size", "method") and dotted overrides (values as text,
 # typed, or a function of the env name). ``debug`` makes everything tiny, for CPU smoke runs.
@@ -83,7 +86,7 @@ class Experiment:
     size: str
     logdir: str
     run: RunConfig
-    agent: Any      # scaffolder_jax.config.AgentConfig
+    agent: Any      # scaffolder_jax.dreamer.config.AgentConfig
     task: Any       # the env's own Config dataclass
 
 
@@ -211,8 +214,8 @@ def _task_run_config(env: str, model_free: bool = False) -> RunConfig:
                        eval_episodes=settings.eval_episodes)
     if not model_free:
         return config
-    budget = agent_config_lib.MODEL_FREE_BUDGET
-    return dataclasses.replace(config, steps=budget, num_envs=agent_config_lib.MODEL_FREE_ENVS,
+    budget = ppo_config_lib.MODEL_FREE_BUDGET
+    return dataclasses.replace(config, steps=budget, num_envs=ppo_config_lib.MODEL_FREE_ENVS,
                                expl_until=0, eval_every=max(settings.eval_every, budget // 100))
 
 
@@ -233,14 +236,14 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experiment:
     """The experiment tree from parsed flags and the ``(key, text)`` dotted overrides."""
     if args.env not in agent_config_lib.TASK_SETTINGS:
-        raise UsageError(f"env {args.env!r} has no task settings in scaffolder_jax.config; "
+        raise UsageError(f"env {args.env!r} has no task settings in scaffolder_jax.dreamer.config; "
                          f"envs with settings: {', '.join(agent_config_lib.TASK_SETTINGS)}")
     overrides: list[tuple[str, Any]] = []
     top = {"size": None, "method": "scaffolder"}
     for name in args.configs:
         top.update({key: value for key, value in BLOCKS[name].items() if key in top})
     method = args.method or top["method"]
-    model_free = method in agent_config_lib.MODEL_FREE_METHODS
+    model_free = method in ppo_config_lib.MODEL_FREE_METHODS
     for name in args.configs:
         # A model-free method has no Dreamer agent settings: its block says its own.
         overrides += [(key, value(args.env) if callable(value) else value)
@@ -249,10 +252,10 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
         if model_free:
             overrides += list(MODEL_FREE_BLOCKS.get(name, {}).items())
     overrides += dotted
-    size = args.size or top["size"] or (agent_config_lib.MODEL_FREE_SIZE if model_free else
+    size = args.size or top["size"] or (ppo_config_lib.MODEL_FREE_SIZE if model_free else
                                          agent_config_lib.TASK_SETTINGS[args.env].size)
     try:
-        agent = (agent_config_lib.make_ppo_config(method, size) if model_free else
+        agent = (ppo_config_lib.make_ppo_config(method, size) if model_free else
                  agent_config_lib.make_agent_config(method, size, task=args.env))
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -394,8 +397,8 @@ def run_settings_help() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    envs, methods = registry.list_envs(), list(agent_config_lib.ALL_METHODS)
-    sizes, blocks = list(agent_config_lib.SIZES), list(BLOCKS)
+    envs, methods = registry.list_envs(), list(settings.ALL_METHODS)
+    sizes, blocks = list(SIZES), list(BLOCKS)
     epilog = (f"envs: {', '.join(envs)}\nmethods: {', '.join(methods)}\n"
               f"sizes: {', '.join(sizes)}\nconfig blocks: {', '.join(blocks)}\n"
               "dotted overrides: --run.<field>=V, --agent.<group>.<field>=V, --task.<field>=V "
@@ -454,8 +457,9 @@ def build(experiment: Experiment):
     import envs_mjx
     from envs_mjx import assets
     from envs_mjx.assets import AssetError
-    from scaffolder_jax import loop, ppo_loop
-    from scaffolder_jax.agent import Agent
+    from scaffolder_jax.dreamer import programs as dreamer_programs
+    from scaffolder_jax.dreamer.agent import Agent
+    from scaffolder_jax.ppo import programs as ppo_programs
 
     settings = {f.name: getattr(experiment.task, f.name)
                 for f in dataclasses.fields(experiment.task)}
@@ -471,14 +475,14 @@ def build(experiment: Experiment):
         raise UsageError(f"a --task.<field> setting of {experiment.env}: {error} (its "
                          f"settings: {', '.join(f'{k}={v}' for k, v in settings.items())})"
                          ) from None
-    if experiment.method in agent_config_lib.MODEL_FREE_METHODS:
+    if experiment.method in ppo_config_lib.MODEL_FREE_METHODS:
         try:
-            return ppo_loop.make_ppo_setup(task, experiment.agent, experiment.run)
+            return ppo_programs.make_ppo_setup(task, experiment.agent, experiment.run)
         except ValueError as error:  # the rollout must split into whole minibatches
             raise UsageError(f"the PPO settings (--run.num_envs, --agent.*): {error}") from None
     agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
     try:
-        return loop.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
+        return dreamer_programs.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
                                experiment.agent.batch_length)
     except ValueError as error:  # the schedule's check of the run settings (e.g. the budget)
         raise UsageError(f"the run settings (--steps, --run.*): {error}") from None

@@ -5,7 +5,7 @@ overrides; the method is always scaffolder, with ``agent.td_probe`` on), in the 
 (``train``). At every evaluation point (every ``--every`` env steps, the first and the last
 included) it collects about ``--transitions`` records of π⁻ in the real env per seed and
 compares Scaffolder's λ-return (NLI, v(s⁻, s⁺)) and the target λ-return (target WM, a critic on
-s⁻ alone) with the Monte-Carlo return (scaffolder_jax/td_lambda.py). Under ``--out`` (default:
+s⁻ alone) with the Monte-Carlo return (scaffolder_jax/dreamer/td_lambda.py). Under ``--out`` (default:
 the logdir):
 
 - ``td_lambda.jsonl``: one line per analysis point and seed (``step``, ``seed``,
@@ -197,7 +197,7 @@ def report_markdown(rows: list[dict], title: str, command: str) -> str:
     seeds = max(row["seeds"] for row in rows)
     lines = [f"# TD(λ) accuracy: {title}", "",
              "Mean absolute error of each λ-return estimate of π⁻'s return against the "
-             "Monte-Carlo return on real π⁻ states (scaffolder_jax/td_lambda.py): scaffolded = "
+             "Monte-Carlo return on real π⁻ states (scaffolder_jax/dreamer/td_lambda.py): scaffolded = "
              "NLI in the scaffolded world model with v(s⁻, s⁺); target = imagination in the "
              "target world model with a critic on s⁻ alone. Advantage = target MAE − "
              "scaffolded MAE (positive: the scaffolded λ-return is closer). Mean ± standard "
@@ -238,7 +238,7 @@ def drop_recomputed(path: pathlib.Path, resume_step: int | None) -> int:
 
 def make_hook(setup, transitions: int, out: pathlib.Path, logger):
     """``train``'s ``after_evaluation``: analyse every seed, append its records."""
-    from scaffolder_jax import td_lambda
+    from scaffolder_jax.dreamer import td_lambda
     from scaffolder_jax.runtime import distributed
 
     analysis = td_lambda.make_analysis(setup.agent, setup.task, transitions)

@@ -140,7 +140,7 @@ def cli_error(cli, argv) -> tuple[int, str]:
 
 
 def fake_setup(steps: int, devices: int, env_devices: int):
-    from scaffolder_jax import loop
+    from scaffolder_jax.dreamer import programs as dreamer_programs
     from scaffolder_jax.runtime.config import RunConfig
     from tests.fake_agent import FakeAgent, FakeAgentConfig, TinyEnv
 
@@ -150,7 +150,7 @@ def fake_setup(steps: int, devices: int, env_devices: int):
                          save_every=1e9, video=False, devices=devices,
                          env_devices=env_devices)
     agent = FakeAgent(config, env.obs_spec, env.action_spec)
-    return loop.make_setup(env, agent, run, config.batch_size, config.batch_length)
+    return dreamer_programs.make_setup(env, agent, run, config.batch_size, config.batch_length)
 
 
 def fake_budget(chunks: int) -> int:

@@ -14,9 +14,13 @@ import pytest
 
 from envs_mjx import registry
 from envs_mjx.core import ActionSpec, ObsSpec, image, vector
-from scaffolder_jax import behavior, dists, imagine as imagine_lib, rssm as rssm_lib
-from scaffolder_jax.agent import Agent
-from scaffolder_jax.config import METHODS, apply_overrides, make_agent_config
+from scaffolder_jax import dists
+from scaffolder_jax.dreamer import behavior
+from scaffolder_jax.dreamer import imagine as imagine_lib
+from scaffolder_jax.dreamer import rssm as rssm_lib
+from scaffolder_jax.dreamer.actor_losses import target_actor_loss
+from scaffolder_jax.dreamer.agent import Agent
+from scaffolder_jax.dreamer.config import METHODS, apply_overrides, make_agent_config
 
 B, T, H = 2, 8, 3
 SMALL = {"precision": "float32", "batch_size": B, "batch_length": T, "imag_horizon": H,
@@ -128,8 +132,8 @@ def actor_probe(agent, params, seed=0):
                                 {k[5:]: v for k, v in shapes.items() if k.startswith("imag/")})
 
     def probe(params):
-        loss, (_, returns, _, _) = agent._actor_loss(
-            params["actor"], params, starts, jnp.zeros(n, bool), dists.retnorm_init(), noise)
+        loss, (_, returns, _, _) = target_actor_loss(
+            agent, params["actor"], params, starts, jnp.zeros(n, bool), dists.retnorm_init(), noise)
         return loss, returns
 
     return compile_cpu(probe, params)
@@ -496,7 +500,7 @@ def _actor_grads_and_step(agent):
 
     def grads_and_step(params):
         def loss(actor_params, params):
-            return agent._actor_loss(actor_params, params, starts, jnp.zeros(n, bool),
+            return target_actor_loss(agent, actor_params, params, starts, jnp.zeros(n, bool),
                                      dists.retnorm_init(), noise)
 
         grads = jax.grad(lambda p: loss(p["actor"], p)[0])(params)

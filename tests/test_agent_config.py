@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from envs_mjx.core import ActionSpec, KeySpec, ObsSpec, image, vector
-from scaffolder_jax import config as cfg_lib
-from scaffolder_jax.agent import Agent
-from scaffolder_jax.config import (METHODS, SIZES, TASK_SETTINGS, apply_overrides,
-                                   make_agent_config)
+from scaffolder_jax.dreamer import config as cfg_lib
+from scaffolder_jax.dreamer.agent import Agent
+from scaffolder_jax.dreamer.config import (METHODS, TASK_SETTINGS, apply_overrides,
+                                           make_agent_config)
+from scaffolder_jax.sizes import SIZES
 
 SPEC = ObsSpec.from_keys(obs=vector(3, "target"), flag=vector(2, "privileged"),
                          cam=image(16, 16, "privileged"))

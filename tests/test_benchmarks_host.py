@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from benchmarks import common, host_loop, rssm_step
-from scaffolder_jax import config as config_lib
-from scaffolder_jax import loop
-from scaffolder_jax.agent import fuses_actor_steps
+from scaffolder_jax.dreamer import config as config_lib
+from scaffolder_jax.dreamer import programs as dreamer_programs
+from scaffolder_jax.dreamer.agent import fuses_actor_steps
 from scaffolder_jax.runtime.config import RunConfig
 from tests.fake_agent import FakeAgent, FakeAgentConfig, TinyEnv
 
@@ -89,7 +89,7 @@ def test_host_replay_windows_are_contiguous_per_env_and_fifo():
 @pytest.fixture(scope="module")
 def fake_setup():
     config = FakeAgentConfig()
-    return loop.make_setup(ENV, FakeAgent(config, ENV.obs_spec, ENV.action_spec), RUN,
+    return dreamer_programs.make_setup(ENV, FakeAgent(config, ENV.obs_spec, ENV.action_spec), RUN,
                            config.batch_size, config.batch_length)
 
 

@@ -11,7 +11,7 @@ import textwrap
 import pytest
 
 from benchmarks import report, suite
-from scaffolder_jax import config as config_lib
+from scaffolder_jax.sizes import SIZES
 
 # --------------------------------------------------------------------------------------------
 # python -m benchmarks.suite --quick, once for the module
@@ -130,7 +130,7 @@ def test_rssm_step_records_and_their_floor(quick):
 
     records = quick[2]["rssm_step"]
     assert [r["method"] for r in records] == ["scaffolder", "dreamerv3"]
-    size = config_lib.SIZES["debug"]
+    size = SIZES["debug"]
     for record, rollouts in zip(records, (2, 1)):
         assert record["size"] == "debug" and record["precision"] == "bfloat16"
         assert (record["deter"], record["units"], record["stoch"], record["classes"]) == \

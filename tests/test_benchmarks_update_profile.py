@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import pytest
 
 from benchmarks import update_profile
-from scaffolder_jax.agent import UPDATE_PHASES, phase
+from scaffolder_jax.dreamer.update import UPDATE_PHASES, phase
 
 
 def test_scope_paths_strip_transforms_and_keep_only_update_scopes():
@@ -30,7 +30,7 @@ def test_nested_events_count_once():
               {"name": "a", "start_ns": 10, "duration_ns": 20},
               {"name": "b", "start_ns": 40, "duration_ns": 20},
               {"name": "c", "start_ns": 200, "duration_ns": 5}]
-    assert [e["name"] for e in update_profile._leaves(events)] == ["a", "b", "c"]
+    assert [e["name"] for e in update_profile.kernel_leaves(events)] == ["a", "b", "c"]
     assert update_profile.busy_ns(events) == 105
     assert update_profile.busy_ns(events[1:]) == 45
 

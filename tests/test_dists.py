@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from scaffolder_jax import behavior, dists
+from scaffolder_jax import dists
+from scaffolder_jax.dreamer import behavior
 
 RNG = np.random.default_rng(0)
 

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from experiments import run as run_cli
-from scaffolder_jax.behavior import TARGET_STATE, named_state, state_input
+from scaffolder_jax.dreamer.behavior import TARGET_STATE, named_state, state_input
 from scaffolder_jax.runtime import host_loop
 
 EVAL_EPISODES = 64          # behind every success rate below

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import run as cli
-from scaffolder_jax import loop
+from scaffolder_jax.dreamer import programs as dreamer_programs
 from scaffolder_jax.runtime import evaluation
 from scaffolder_jax.runtime.checkpoint import Checkpointer
 from scaffolder_jax.runtime.chunk import full_chunk, host_counters, make_prefill, make_train_chunk
@@ -57,7 +57,7 @@ def straight_run(setup, compiled):
 def test_schedule_follows_the_spec_examples():
     def schedule(ratio, envs, batch=16, length=64):
         run = RunConfig(train_ratio=ratio, num_envs=envs, chunk_steps=4096)
-        return loop.make_schedule(run, batch, length)
+        return dreamer_programs.make_schedule(run, batch, length)
 
     assert (schedule(512, 4).steps_per_iter, schedule(512, 4).updates_per_iter) == (1, 2)
     assert (schedule(16, 4).steps_per_iter, schedule(16, 4).updates_per_iter) == (16, 1)
@@ -71,7 +71,7 @@ def test_schedule_follows_the_spec_examples():
     with pytest.raises(ValueError, match="train_ratio"):
         schedule(0, 4)
     with pytest.raises(ValueError, match="prefill needs"):
-        loop.make_schedule(RunConfig(replay_size=100, num_envs=4), 16, 64)
+        dreamer_programs.make_schedule(RunConfig(replay_size=100, num_envs=4), 16, 64)
 
 
 def test_counters_and_realised_train_ratio_are_exact(setup, straight_run):
@@ -225,13 +225,13 @@ def test_the_chunk_traces_one_iteration_once(setup, monkeypatch):
     (most of it for the hand): the chunk must not trace its iteration twice to learn the
     shapes of its sums."""
     calls = []
-    traced = loop._iteration
+    traced = dreamer_programs.iteration
 
     def counting(*args):
         calls.append(1)
         return traced(*args)
 
-    monkeypatch.setattr(loop, "_iteration", counting)
+    monkeypatch.setattr(dreamer_programs, "iteration", counting)
     lowered = make_train_chunk(setup).lower(abstract_run_state(setup),
                                                  full_chunk(setup))
     assert len(calls) == 1 and "while" in lowered.as_text()

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from scaffolder_jax import loop
+from scaffolder_jax.dreamer import programs as dreamer_programs
 from scaffolder_jax.runtime import chunk, compilation, host_loop, seeds
 from scaffolder_jax.runtime.checkpoint import Checkpointer
 from scaffolder_jax.runtime.config import RunConfig
@@ -31,7 +31,7 @@ RUN = RunConfig(steps=10**6, num_envs=3, train_ratio=4, replay_size=60, eval_eve
 
 def make_setup(agent_config=FakeAgentConfig(), **run_changes):
     run = dataclasses.replace(RUN, **run_changes)
-    return loop.make_setup(ENV, FakeAgent(agent_config, ENV.obs_spec, ENV.action_spec), run,
+    return dreamer_programs.make_setup(ENV, FakeAgent(agent_config, ENV.obs_spec, ENV.action_spec), run,
                            agent_config.batch_size, agent_config.batch_length)
 
 
@@ -225,7 +225,7 @@ def test_memory_check_names_the_bytes_needed():
     abstract = seeds.abstract_run_state(setup)
     plan = compilation.memory_plan(abstract)
     schedule = setup.schedule
-    from scaffolder_jax import replay
+    from scaffolder_jax.dreamer import replay
 
     per_step = replay.bytes_per_step(ENV.obs_spec, ENV.action_spec)
     assert plan["replay"] == 2 * schedule.capacity * schedule.num_envs * per_step + 2 * 2 * 4

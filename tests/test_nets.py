@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from envs_mjx.core import ObsSpec, image, vector
-from scaffolder_jax import nets, rssm as rssm_lib
-from scaffolder_jax.world_model import KeySet, embed_size, select_keys
+from scaffolder_jax import nets
+from scaffolder_jax.dreamer import rssm as rssm_lib
+from scaffolder_jax.dreamer.world_model import KeySet, embed_size, select_keys
 
 RNG = np.random.default_rng(0)
 

@@ -342,7 +342,7 @@ def _forearm_overlap_qpos(task, qpos, overlap=0.004):
     half = {side: np.abs(data.geom_xmat[g].reshape(3, 3)[1]) @ model.geom_size[g]
             for side, g in box.items()}
     gap = data.geom_xpos[box["rh"], 1] - data.geom_xpos[box["lh"], 1] - half["rh"] - half["lh"]
-    direction = -piano._forearm_axes()[0][1]     # world y per unit of forearm_tx
+    direction = -piano.forearm_axes()[0][1]     # world y per unit of forearm_tx
     shift = (gap + overlap) / 2
     qpos = qpos.copy()
     qpos[model.joint("rh_forearm_tx").qposadr[0]] += -shift / direction

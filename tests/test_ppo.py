@@ -11,8 +11,9 @@ import yaml
 
 import envs_mjx
 from experiments import run as cli
-from scaffolder_jax import config as config_lib
-from scaffolder_jax import ppo, ppo_loop
+from scaffolder_jax.ppo import agent as ppo_agent
+from scaffolder_jax.ppo import config as ppo_config
+from scaffolder_jax.ppo import programs as ppo_programs
 from scaffolder_jax.runtime.checkpoint import Checkpointer
 from scaffolder_jax.runtime.chunk import full_chunk, host_counters, make_train_chunk
 from scaffolder_jax.runtime.config import RunConfig
@@ -35,7 +36,7 @@ def test_gae_stops_at_a_terminal_in_the_middle():
     By hand: δ = 1.4, 1.0, 3.3, 4.25; A_3 = 4.25, A_2 = 3.3 + 0.72·4.25 = 6.36, A_1 = 1.0,
     A_0 = 1.4 + 0.72·1.0 = 2.12."""
     flags = jnp.array([False, True, False, False])
-    advantage = ppo.gae(REWARD, VALUE, NEXT_VALUE, flags, flags, GAMMA, LAMBDA)
+    advantage = ppo_agent.gae(REWARD, VALUE, NEXT_VALUE, flags, flags, GAMMA, LAMBDA)
     np.testing.assert_allclose(advantage, [2.12, 1.0, 6.36, 4.25], rtol=1e-6)
 
 
@@ -43,7 +44,7 @@ def test_gae_bootstraps_a_truncated_episode_end():
     """o_2 ends the episode by the time limit only: δ_1 = 2 + 0.9·1.5 − 1 = 2.35 bootstraps,
     but A_1 still does not reach into the next episode: A_0 = 1.4 + 0.72·2.35 = 3.092."""
     last = jnp.array([False, True, False, False])
-    advantage = ppo.gae(REWARD, VALUE, NEXT_VALUE, jnp.zeros(4, bool), last, GAMMA, LAMBDA)
+    advantage = ppo_agent.gae(REWARD, VALUE, NEXT_VALUE, jnp.zeros(4, bool), last, GAMMA, LAMBDA)
     np.testing.assert_allclose(advantage, [3.092, 2.35, 6.36, 4.25], rtol=1e-6)
 
 
@@ -55,7 +56,7 @@ def test_gae_bootstraps_a_truncated_episode_end():
     (1.5, -1.0, False),   # above the range but A < 0: likewise
 ])
 def test_the_clipped_objective_has_no_gradient_outside_the_clip_range(ratio, advantage, zero):
-    grad = jax.grad(lambda log_ratio: ppo.clipped_surrogate(
+    grad = jax.grad(lambda log_ratio: ppo_agent.clipped_surrogate(
         log_ratio, jnp.array([advantage]), 0.2, jnp.array([True])))(jnp.log(jnp.array([ratio])))
     if zero:
         assert float(grad[0]) == 0.0
@@ -65,9 +66,9 @@ def test_the_clipped_objective_has_no_gradient_outside_the_clip_range(ratio, adv
 
 def test_running_normalisation_matches_the_data_statistics():
     data = jax.random.normal(jax.random.PRNGKey(0), (3, 50, 2)) * jnp.array([2.0, 0.5]) + 3.0
-    stats = ppo.norm_init(2)
+    stats = ppo_agent.norm_init(2)
     for part in data:
-        stats = ppo.norm_update(stats, part)
+        stats = ppo_agent.norm_update(stats, part)
     flat = data.reshape(-1, 2)
     np.testing.assert_allclose(stats["mean"], flat.mean(0), rtol=1e-4)
     np.testing.assert_allclose(stats["var"], flat.var(0), rtol=1e-3)
@@ -83,11 +84,11 @@ PROBE_STEPS = 12_288
 @pytest.fixture(scope="module")
 def probe_run():
     task = envs_mjx.make("probe_cue")
-    config = dataclasses.replace(config_lib.make_ppo_config("aac", "debug"), rollout_length=16,
+    config = dataclasses.replace(ppo_config.make_ppo_config("aac", "debug"), rollout_length=16,
                                  epochs=4, minibatches=4, budget=PROBE_STEPS)
     run = RunConfig(steps=PROBE_STEPS, num_envs=16, seeds=(0, 1), chunk_steps=2048,
                              eval_episodes=64)
-    setup = ppo_loop.make_ppo_setup(task, config, run)
+    setup = ppo_programs.make_ppo_setup(task, config, run)
     state = init_run_state(setup)
     chunk = make_train_chunk(setup)
     while int(host_counters(state)["env_steps"][0]) < PROBE_STEPS:
@@ -115,8 +116,8 @@ def test_ppo_follows_the_cue_on_every_seed(probe_run):
 
 def _agent(method: str, env: str = "car_flag"):
     task = envs_mjx.make(env)
-    agent = ppo.PPOAgent(config_lib.make_ppo_config(method, "debug"), task.obs_spec,
-                         task.action_spec, ppo_loop.sim_state_size(task))
+    agent = ppo_agent.PPOAgent(ppo_config.make_ppo_config(method, "debug"), task.obs_spec,
+                         task.action_spec, ppo_programs.sim_state_size(task))
     state = task.reset(jax.random.PRNGKey(1))
     obs = jax.tree.map(lambda x: x[None], state.obs)
     return agent, jax.jit(agent.init)(jax.random.PRNGKey(2)), obs
@@ -153,12 +154,12 @@ def test_the_rma_regressor_targets_the_teachers_latent_with_stopped_gradients():
     batch = {"history": carry["history"], "sim_state": jnp.array([[0.3, -0.2, 1.0, 0.0]]),
              "valid": jnp.array([True])}
     grads = jax.jit(jax.grad(
-        lambda p: ppo_loop.adaptation_loss(agent, p["adapt"], p, norm, batch)))(params)
+        lambda p: ppo_programs.adaptation_loss(agent, p["adapt"], p, norm, batch)))(params)
     assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(grads["extrinsics"]))
     assert any(float(jnp.max(jnp.abs(g))) > 0.0 for g in jax.tree.leaves(grads["adapt"]))
     expected = jnp.mean(jnp.square(agent.student_latent(params, norm, batch["history"])
                                    - agent.teacher_latent(params, norm, batch["sim_state"])))
-    np.testing.assert_allclose(ppo_loop.adaptation_loss(agent, params["adapt"], params, norm,
+    np.testing.assert_allclose(ppo_programs.adaptation_loss(agent, params["adapt"], params, norm,
                                                         batch), expected, rtol=1e-6)
 
 
@@ -266,7 +267,7 @@ def test_image_keys_go_through_the_cnn_with_the_frames_on_channels():
 
     spec = ObsSpec.from_keys(camera=image(16, 16, "target"), joints=vector(3, "target"),
                              side=image(16, 16, "privileged"))
-    agent = ppo.PPOAgent(config_lib.make_ppo_config("aac", "debug"), spec, ActionSpec(size=2),
+    agent = ppo_agent.PPOAgent(ppo_config.make_ppo_config("aac", "debug"), spec, ActionSpec(size=2),
                          sim_size=1)
     train_state = agent.init(jax.random.PRNGKey(0))
     actor_cnn = train_state.params["actor"]["params"]["torso"]["cnn0"]

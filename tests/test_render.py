@@ -240,7 +240,7 @@ def test_primitive_intersections_match_mj_ray_from_anywhere(kind):
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     expected = np.array([mujoco.mj_ray(m, d, o, r, None, 1, -1, np.zeros(1, np.int32))
                          for o, r in zip(origin, ray)])
-    fn = render._DISTANCE_FNS[render.RENDER_TYPES.index(int(m.geom_type[0]))]
+    fn = render.DISTANCE_FNS[render.RENDER_TYPES.index(int(m.geom_type[0]))]
     size = jnp.asarray(m.geom_size, jnp.float32)
     ours = jax.jit(jax.vmap(lambda o, r: fn(size, o[None], tuple(c[None, None] for c in r))))(
         jnp.asarray(origin, jnp.float32), jnp.asarray(ray, jnp.float32))

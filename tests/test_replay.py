@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from envs_mjx import core
-from scaffolder_jax import replay as replay_lib
+from scaffolder_jax.dreamer import replay as replay_lib
 
 OBS_SPEC = core.ObsSpec.from_keys(pos=core.vector(2, "target"),
                                   view=core.image(2, 2, "privileged", channels=1))

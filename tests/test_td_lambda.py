@@ -16,9 +16,9 @@ import pytest
 
 from experiments import run as run_cli
 from experiments import td_lambda as command
-from scaffolder_jax import td_lambda
-from scaffolder_jax.agent import Agent
-from scaffolder_jax.config import apply_overrides, make_agent_config
+from scaffolder_jax.dreamer import td_lambda
+from scaffolder_jax.dreamer.agent import Agent
+from scaffolder_jax.dreamer.config import apply_overrides, make_agent_config
 from scaffolder_jax.runtime.seeds import init_run_state
 
 TRANSITIONS = 100

@@ -18,9 +18,12 @@ import pytest
 from benchmarks import common, rssm_step
 from envs_mjx.core import ActionSpec, ObsSpec, vector
 from experiments import run as cli
-from scaffolder_jax import behavior, config as config_lib, rssm as rssm_lib
-from scaffolder_jax.agent import Agent
-from scaffolder_jax.config import SIZES, apply_overrides, make_agent_config
+from scaffolder_jax.dreamer import behavior
+from scaffolder_jax.dreamer import config as config_lib
+from scaffolder_jax.dreamer import rssm as rssm_lib
+from scaffolder_jax.dreamer.agent import Agent
+from scaffolder_jax.dreamer.config import apply_overrides, make_agent_config
+from scaffolder_jax.sizes import SIZES
 from tests.test_agent import SMALL, H, T, random_batch
 
 RTOL, ATOL = 1e-5, 1e-6

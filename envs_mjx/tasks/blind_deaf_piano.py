@@ -323,7 +323,7 @@ def _add_fingertip_sites(hand: mujoco.MjSpec) -> None:
                                 type=mujoco.mjtGeom.mjGEOM_SPHERE, size=(0.004, 0, 0), group=4)
 
 
-def _forearm_axes() -> np.ndarray:
+def forearm_axes() -> np.ndarray:
     """Rows: the world directions of the forearm frame's x, y, z axes."""
     matrix = np.zeros(9)
     mujoco.mju_quat2Mat(matrix, np.asarray(FOREARM_QUAT, float))
@@ -333,7 +333,7 @@ def _forearm_axes() -> np.ndarray:
 def forearm_tx_range(side: str, y_limits: tuple[float, float]) -> tuple[float, float]:
     """The slide range that keeps the forearm's y within ``y_limits``; the slide's axis is the
     forearm's -x, which points along the world's y."""
-    direction = -_forearm_axes()[0]
+    direction = -forearm_axes()[0]
     if not np.isclose(abs(direction[1]), 1.0):
         raise RuntimeError(f"forearm_tx is expected to slide along world y, not {direction}")
     ends = sorted((limit - FOREARM_POS[side][1]) / direction[1] for limit in y_limits)

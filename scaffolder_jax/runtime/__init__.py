@@ -17,6 +17,6 @@ method, one concern a module:
 - ``checkpoint``, ``logger``, ``distributed``: orbax checkpoints with exact resume, metrics and
   videos, meshes and multi-host runs.
 
-The DreamerV3 presets bring their programs from ``scaffolder_jax.loop``, the model-free
-baselines from ``scaffolder_jax.ppo_loop``.
+The DreamerV3 presets bring their programs from ``scaffolder_jax.dreamer.programs``, the model-free
+baselines from ``scaffolder_jax.ppo.programs``.
 """

@@ -11,8 +11,8 @@ again prunes it, and ``restore_latest`` falls back to an older checkpoint if the
 load. Opening the directory also removes the temporary directories of saves a kill cut short.
 
 Sharded states (several devices) are saved shard by shard and restored into the shardings of the
-restore target (``loop.abstract_run_state`` carries the run's), so a run can resume on another
-number of devices.
+restore target (``runtime.seeds.abstract_run_state`` carries the run's), so a run can resume on
+another number of devices.
 
 Zero-size arrays (``mjx.Data.act`` of a model without actuator activations, such as the Shadow
 Hand) hold nothing, and orbax refuses to save them: they are stored as empty nodes and rebuilt

@@ -2,7 +2,8 @@
 
 A run's ``RunState`` has the seed axis first on every leaf, so several devices are a sharding of
 that axis: a ``jax.sharding.Mesh`` with axes ``("seeds", "envs")`` of shape
-``(devices / env_devices, env_devices)`` and a ``NamedSharding`` per leaf (``loop.state_sharding``).
+``(devices / env_devices, env_devices)`` and a ``NamedSharding`` per leaf
+(``runtime.seeds.state_sharding``).
 Seeds never talk to each other, so sharding seeds costs no communication; sharding the env axis
 as well (``env_devices > 1``) splits each seed's envs and replay over a group of devices and lets
 XLA insert the collectives the updates need (the agent's parameters are replicated inside the

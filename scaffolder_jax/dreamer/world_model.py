@@ -15,8 +15,9 @@ import jax
 import jax.numpy as jnp
 
 from envs_mjx.core import STREAMS, ObsSpec
-from scaffolder_jax import dists, nets, rssm as rssm_lib
-from scaffolder_jax.config import AgentConfig
+from scaffolder_jax import dists, nets
+from scaffolder_jax.dreamer import rssm as rssm_lib
+from scaffolder_jax.dreamer.config import AgentConfig
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient

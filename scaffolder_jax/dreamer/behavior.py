@@ -13,7 +13,7 @@ from jax.flatten_util import ravel_pytree
 
 from envs_mjx.core import ActionSpec
 from scaffolder_jax import dists, nets
-from scaffolder_jax.config import ActorConfig, AgentConfig, CriticConfig
+from scaffolder_jax.dreamer.config import ActorConfig, AgentConfig, CriticConfig
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient

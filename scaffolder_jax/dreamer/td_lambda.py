@@ -29,15 +29,13 @@ import jax.numpy as jnp
 
 from envs_mjx import core
 from scaffolder_jax import dists
-from scaffolder_jax.behavior import lambda_returns
-from scaffolder_jax.imagine import (
-    imagine,
-    imagine_nested,
-    imagine_noise_shapes,
-    nested_noise_shapes,
-)
+from scaffolder_jax.dreamer.behavior import lambda_returns
+from scaffolder_jax.dreamer.imagine import (imagine, imagine_nested, imagine_noise_shapes,
+                                            nested_noise_shapes)
+from scaffolder_jax.dreamer.update import PROBE_NOISE_TAG, phase
 
 f32 = jnp.float32
+sg = jax.lax.stop_gradient
 
 # Folded into each seed's key (then the env step is): the analysis draws numbers of its own,
 # apart from training's and evaluation's (eval_keys folds in 0x5EED).
@@ -186,3 +184,22 @@ def analysis_keys(seeds, env_step: int) -> jax.Array:
     return jnp.stack([jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(int(seed)),
                                                             ANALYSIS_TAG), env_step)
                       for seed in seeds])
+
+
+def probe_trajectory(agent, params, actor_params, starts, terminal, key, metrics):
+    """``td_probe``: π⁻ rolled out in the target WM from the target posteriors, with R⁻,
+    C⁻ and the probe critic's own values (DreamerV3's imagination) → (traj, λ-returns).
+    Its noise comes from a key of its own (``PROBE_NOISE_TAG``)."""
+    cfg, horizon = agent.config, agent.config.imag_horizon
+    noise = dists.uniform_noise(jax.random.fold_in(key, PROBE_NOISE_TAG),
+                                imagine_noise_shapes(agent.wm, terminal.shape[0], horizon))
+    with phase("probe_critic"), phase("imagine"):
+        traj, _, rewards = imagine(agent.wm, params["wm"], agent.actor, actor_params,
+                                   starts["post"], terminal, horizon, noise, "",
+                                   cfg.discount)
+    traj = jax.tree.map(sg, traj)
+    values = agent.probe_critic.mean(params["probe_critic"], traj)
+    returns = sg(lambda_returns(sg(rewards), values, traj["cont"], cfg.discount,
+                                cfg.return_lambda, unroll=horizon))
+    metrics["probe_critic/return_mean"] = returns.mean()
+    return traj, returns

@@ -30,7 +30,7 @@ import optax
 from flax import struct
 
 from envs_mjx import core
-from scaffolder_jax import ppo
+from scaffolder_jax.ppo import agent as ppo_agent
 from scaffolder_jax.runtime import distributed
 from scaffolder_jax.runtime.chunk import (
     count_collection,
@@ -72,7 +72,7 @@ def make_ppo_schedule(run: RunConfig, config) -> PPOSchedule:
 
 @struct.dataclass
 class PPOState:
-    agent: Any                 # ppo.TrainState
+    agent: Any                 # ppo_agent.TrainState
     env: core.EnvState         # (num_envs, ...)
     carry: Any                 # the acting carry for num_envs
     rng: jax.Array
@@ -97,7 +97,7 @@ def make_ppo_setup(task: core.Env, config, run: RunConfig) -> Setup:
             f"{config.method} runs each seed's envs on one device: use --run.env_devices=1")
     schedule = make_ppo_schedule(run, config)
     mesh = distributed.make_mesh(run.devices, run.env_devices, len(run.seeds), run.num_envs)
-    agent = ppo.PPOAgent(config, task.obs_spec, task.action_spec, sim_state_size(task))
+    agent = ppo_agent.PPOAgent(config, task.obs_spec, task.action_spec, sim_state_size(task))
     return Setup(task=task, agent=agent, run=run, schedule=schedule,
                  train_env=core.wrap_for_training(task, run.num_envs),
                  eval_env=core.wrap_for_training(task, run.eval_episodes), mesh=mesh,
@@ -116,7 +116,7 @@ def _init_one(setup: Setup, key: jax.Array) -> PPOState:
 # --------------------------------------------------------------------------------------------
 
 
-def _latent(agent: ppo.PPOAgent, params, norm, teacher: bool, sim_state, history):
+def _latent(agent: ppo_agent.PPOAgent, params, norm, teacher: bool, sim_state, history):
     if not agent.rma:
         return None
     if teacher:
@@ -134,7 +134,7 @@ def _rollout_step(setup: Setup, teacher: bool, state: PPOState, _):
     carry = agent.observe(state.carry, env_state.obs, env_state.is_first)
     sim_state = env_state.info["sim_state"]
     latent = _latent(agent, params, norm, teacher, sim_state, carry.get("history"))
-    action = ppo.sample(agent.policy(params, norm, carry["frames"], latent), key)
+    action = ppo_agent.sample(agent.policy(params, norm, carry["frames"], latent), key)
     carry["action"] = action
     privileged = jnp.full(env_state.is_last.shape, agent.rma and teacher)
     stats = episode_stats(env_state, privileged)
@@ -158,18 +158,18 @@ def _collect(setup: Setup, teacher: bool, state: PPOState):
     return state, records, jax.tree.map(lambda x: jnp.sum(x, axis=0), stats)
 
 
-def _updated_norm(agent: ppo.PPOAgent, norm: dict, records: dict, final_obs: dict) -> dict:
+def _updated_norm(agent: ppo_agent.PPOAgent, norm: dict, records: dict, final_obs: dict) -> dict:
     """The running statistics after the rollout's observations (every frame, also the one the
     next rollout starts from)."""
     norm = dict(norm)
     for name in norm:
-        if name == ppo.SIM_STATE:
+        if name == ppo_agent.SIM_STATE:
             values = records["sim_state"]
         else:
             stream, key = name.split("/", 1)
             values = jnp.concatenate([records["obs"][stream][key],
                                       final_obs[stream][key][None]], axis=0)
-        norm[name] = ppo.norm_update(norm[name], values)
+        norm[name] = ppo_agent.norm_update(norm[name], values)
     return norm
 
 
@@ -192,28 +192,28 @@ def learning_rate(config, env_step, stage_steps: int, iter_steps: int):
     return config.lr * jnp.clip(left, iter_steps / stage_steps, 1.0)
 
 
-def _ppo_loss(agent: ppo.PPOAgent, params, norm, batch):
+def _ppo_loss(agent: ppo_agent.PPOAgent, params, norm, batch):
     config = agent.config
     latent = _latent(agent, params, norm, True, batch.get("sim_state"), None)
     out = agent.policy(params, norm, batch["frames"], latent)
-    log_ratio = ppo.log_prob(out, batch["action"]) - batch["log_prob"]
+    log_ratio = ppo_agent.log_prob(out, batch["action"]) - batch["log_prob"]
     mask = batch["valid"]
     advantage = batch["advantage"]
     if config.norm_adv:
-        mean = ppo.masked_mean(advantage, mask)
-        std = jnp.sqrt(ppo.masked_mean(jnp.square(advantage - mean), mask))
+        mean = ppo_agent.masked_mean(advantage, mask)
+        std = jnp.sqrt(ppo_agent.masked_mean(jnp.square(advantage - mean), mask))
         advantage = (advantage - mean) / (std + 1e-8)
-    policy_loss = ppo.clipped_surrogate(log_ratio, advantage, config.clip, mask)
+    policy_loss = ppo_agent.clipped_surrogate(log_ratio, advantage, config.clip, mask)
     value = agent.value(params, norm, batch["frames"], batch["obs"], latent)
-    value_loss = ppo.value_loss(value, batch["value"], batch["return"],
+    value_loss = ppo_agent.value_loss(value, batch["value"], batch["return"],
                                 config.clip if config.clip_value else None, mask)
-    entropy = ppo.masked_mean(ppo.entropy(out), mask)
+    entropy = ppo_agent.masked_mean(ppo_agent.entropy(out), mask)
     loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * entropy
     ratio = jnp.exp(log_ratio)
     metrics = {"ppo/loss": loss, "ppo/policy_loss": policy_loss, "ppo/value_loss": value_loss,
                "ppo/entropy": entropy,
-               "ppo/approx_kl": ppo.masked_mean((ratio - 1.0) - log_ratio, mask),
-               "ppo/clipfrac": ppo.masked_mean(
+               "ppo/approx_kl": ppo_agent.masked_mean((ratio - 1.0) - log_ratio, mask),
+               "ppo/clipfrac": ppo_agent.masked_mean(
                    (jnp.abs(ratio - 1.0) > config.clip).astype(f32), mask)}
     return loss, metrics
 
@@ -230,13 +230,13 @@ def _apply_if_finite(params, opt, new_params, new_opt, finite):
     return keep(new_params, params), keep(new_opt, opt)
 
 
-def _ppo_minibatch(agent: ppo.PPOAgent, lr, carry, batch):
+def _ppo_minibatch(agent: ppo_agent.PPOAgent, lr, carry, batch):
     train_state, counters = carry
     trained = agent.ppo_params(train_state.params)
     grads, metrics = jax.grad(
         lambda p: _ppo_loss(agent, {**train_state.params, **p}, train_state.norm, batch),
         has_aux=True)(trained)
-    updates, opt = ppo.make_ppo_optimizer(agent.config).update(grads, train_state.opt["ppo"])
+    updates, opt = ppo_agent.make_ppo_optimizer(agent.config).update(grads, train_state.opt["ppo"])
     new = optax.apply_updates(trained, jax.tree.map(lambda u: -lr * u, updates))
     finite = _all_finite((grads, metrics))
     new, opt = _apply_if_finite(trained, train_state.opt["ppo"], new, opt, finite)
@@ -270,7 +270,7 @@ def _epochs(setup: Setup, minibatch_step, state: PPOState, batch: dict, key):
     return state.replace(agent=train_state, counters=counters), metrics
 
 
-def _ppo_iteration(setup: Setup, state: PPOState):
+def _ppoiteration(setup: Setup, state: PPOState):
     """Collect with the PPO policy (AAC's actor, RMA+'s teacher) and train it."""
     agent, config, schedule = setup.agent, setup.agent.config, setup.schedule
     step_before = state.counters["env_steps"]
@@ -286,10 +286,10 @@ def _ppo_iteration(setup: Setup, state: PPOState):
     value = jax.vmap(lambda f, o, z: agent.value(params, norm, f, o, z))(
         records["frames"], records["obs"], latent)
     final_value = agent.value(params, norm, final_carry["frames"], state.env.obs, final_latent)
-    log_prob = jax.vmap(lambda f, z, a: ppo.log_prob(agent.policy(params, norm, f, z), a))(
+    log_prob = jax.vmap(lambda f, z, a: ppo_agent.log_prob(agent.policy(params, norm, f, z), a))(
         records["frames"], latent, records["action"])
     next_value = jnp.concatenate([value[1:], final_value[None]], axis=0)
-    advantage = ppo.gae(records["reward"], value, next_value, records["terminal"],
+    advantage = ppo_agent.gae(records["reward"], value, next_value, records["terminal"],
                         records["last"], config.discount, config.gae_lambda)
     advantage = jnp.where(records["valid"], advantage, 0.0)
     batch = _flat({"frames": records["frames"], "obs": records["obs"],
@@ -312,21 +312,22 @@ def _ppo_iteration(setup: Setup, state: PPOState):
 # --------------------------------------------------------------------------------------------
 
 
-def adaptation_loss(agent: ppo.PPOAgent, adapt_params, params, norm, batch):
+def adaptation_loss(agent: ppo_agent.PPOAgent, adapt_params, params, norm, batch):
     """MSE between φ(history) and the teacher's latent μ(sim_state), which is a fixed target:
     its gradients are stopped, so stage 2 never moves μ."""
     target = sg(agent.teacher_latent(params, norm, batch["sim_state"]))
     predicted = agent.student_latent({**params, "adapt": adapt_params}, norm, batch["history"])
     error = jnp.mean(jnp.square(predicted - target), axis=-1)
-    return ppo.masked_mean(error, batch["valid"])
+    return ppo_agent.masked_mean(error, batch["valid"])
 
 
-def _adapt_minibatch(agent: ppo.PPOAgent, carry, batch):
+def _adapt_minibatch(agent: ppo_agent.PPOAgent, carry, batch):
     train_state, counters = carry
     params = train_state.params
     loss, grads = jax.value_and_grad(adaptation_loss, argnums=1)(
         agent, params["adapt"], params, train_state.norm, batch)
-    updates, opt = ppo.make_adapt_optimizer(agent.config).update(grads, train_state.opt["adapt"])
+    optimizer = ppo_agent.make_adapt_optimizer(agent.config)
+    updates, opt = optimizer.update(grads, train_state.opt["adapt"])
     new = optax.apply_updates(params["adapt"], updates)
     finite = _all_finite((grads, loss))
     new, opt = _apply_if_finite(params["adapt"], train_state.opt["adapt"], new, opt, finite)
@@ -336,7 +337,7 @@ def _adapt_minibatch(agent: ppo.PPOAgent, carry, batch):
     return (train_state, count_update(counters, metrics)), metrics
 
 
-def _student_iteration(setup: Setup, state: PPOState):
+def _studentiteration(setup: Setup, state: PPOState):
     """Collect with the deployed student and regress its latent onto the teacher's."""
     state, records, stats = _collect(setup, False, state)
     batch = _flat({k: records[k] for k in ("history", "sim_state", "valid")})
@@ -352,21 +353,21 @@ def _student_iteration(setup: Setup, state: PPOState):
 # --------------------------------------------------------------------------------------------
 
 
-def _iteration(setup: Setup, state: PPOState, _):
+def iteration(setup: Setup, state: PPOState, _):
     agent = setup.agent
     if not agent.rma:
-        return _ppo_iteration(setup, state)
+        return _ppoiteration(setup, state)
     # The stage only moves forward, once the teacher's share of the budget is spent. The
     # seeds step together, so they share it: one branch runs for all of them.
     reached = state.counters["env_steps"] >= agent.config.teacher_steps
     stage = max_over_seeds(jnp.maximum(state.agent.stage, reached.astype(jnp.int32)))
     state = state.replace(agent=state.agent.replace(stage=stage))
-    return jax.lax.cond(stage == 0, functools.partial(_ppo_iteration, setup),
-                        functools.partial(_student_iteration, setup), state)
+    return jax.lax.cond(stage == 0, functools.partial(_ppoiteration, setup),
+                        functools.partial(_studentiteration, setup), state)
 
 
 def _chunk_one(setup: Setup, state: PPOState, num_iters: jax.Array):
-    return run_iterations(functools.partial(_iteration, setup), state, num_iters,
+    return run_iterations(functools.partial(iteration, setup), state, num_iters,
                           setup.schedule.updates_per_iter)
 
 

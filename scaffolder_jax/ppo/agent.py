@@ -2,7 +2,7 @@
 
 GAE, the clipped surrogate and value losses, running mean/std normalisation, the networks and
 the agent that acts. The collection and the update as a chunk of the shared training loop are
-in ``scaffolder_jax.ppo_loop``.
+in ``scaffolder_jax.ppo.programs``.
 
 What each policy reads (observations are structure: ``obs["target"]`` is o⁻,
 ``obs["privileged"]`` oᵖ; ``sim_state`` lives in the env's info, outside ``obs``):
@@ -29,8 +29,8 @@ import optax
 from flax import struct
 
 from envs_mjx.core import ActionSpec, ObsSpec
-from scaffolder_jax.config import PPOConfig
 from scaffolder_jax.nets import ConvEncoder
+from scaffolder_jax.ppo.config import PPOConfig
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient

@@ -15,9 +15,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from scaffolder_jax import config as config_lib, dists, rssm as rssm_lib
-from scaffolder_jax.behavior import Actor, named_state, trajectory_weights
-from scaffolder_jax.world_model import WorldModel
+from scaffolder_jax import dists
+from scaffolder_jax.dreamer import config as config_lib
+from scaffolder_jax.dreamer import rssm as rssm_lib
+from scaffolder_jax.dreamer.behavior import Actor, named_state, trajectory_weights
+from scaffolder_jax.dreamer.world_model import WorldModel
 
 f32 = jnp.float32
 

@@ -59,7 +59,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs_mjx import core
-from scaffolder_jax import replay as replay_lib
+from scaffolder_jax.dreamer import replay as replay_lib
 from scaffolder_jax.runtime import distributed
 from scaffolder_jax.runtime.chunk import (
     count_collection,
@@ -113,8 +113,6 @@ def make_schedule(run: RunConfig, batch_size: int, batch_length: int) -> Schedul
                     capacity)
 
 
-
-
 # --------------------------------------------------------------------------------------------
 # State
 # --------------------------------------------------------------------------------------------
@@ -131,7 +129,6 @@ class DreamerState:
     counters: dict             # int32 scalars, see COUNTERS
 
 
-
 def make_setup(task: core.Env, agent, run: RunConfig, batch_size: int,
                batch_length: int) -> Setup:
     """``task``: an unwrapped env (``envs_mjx.make(name)``); ``agent``: an ``Agent``. The mesh
@@ -143,7 +140,6 @@ def make_setup(task: core.Env, agent, run: RunConfig, batch_size: int,
                  train_env=core.wrap_for_training(task, run.num_envs),
                  eval_env=core.wrap_for_training(task, run.eval_episodes * eval_blocks(agent)),
                  mesh=mesh, programs=DREAMER)
-
 
 
 def _init_one(setup: Setup, key: jax.Array) -> DreamerState:
@@ -174,8 +170,6 @@ def _along_envs(mesh, num_envs: int, env_axis: int, subtree, where: str):
     return jax.tree_util.tree_map_with_path(leaf, subtree)
 
 
-
-
 def _shard_envs(setup: Setup, shapes: DreamerState, shardings: DreamerState) -> DreamerState:
     """The env axis of the envs, acting carry, policy flags (axis 1) and replay steps (axis 2)
     over the mesh's ``envs`` axis (agent, rng and counters stay replicated inside each seed's
@@ -185,7 +179,6 @@ def _shard_envs(setup: Setup, shapes: DreamerState, shardings: DreamerState) -> 
         env=envs(1, shapes.env, "env"), carry=envs(1, shapes.carry, "carry"),
         explore=envs(1, shapes.explore, "explore"),
         replay=shardings.replay.replace(steps=envs(2, shapes.replay.steps, "replay.steps")))
-
 
 
 # --------------------------------------------------------------------------------------------
@@ -202,7 +195,6 @@ def _transition(setup: Setup, env_state: core.EnvState, action: jax.Array) -> di
             "is_terminal": env_state.is_terminal}
 
 
-
 def _advance(setup: Setup, state: DreamerState, transition: dict, rng: jax.Array) -> DreamerState:
     """Insert the transition, step the envs, count the env steps."""
     counters = dict(state.counters)
@@ -210,8 +202,6 @@ def _advance(setup: Setup, state: DreamerState, transition: dict, rng: jax.Array
     return state.replace(env=setup.train_env.step(state.env, transition["action"]),
                          replay=replay_lib.insert(state.replay, transition), rng=rng,
                          counters=counters)
-
-
 
 
 def _policy_step(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, dict]:
@@ -231,7 +221,6 @@ def _policy_step(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, di
     return _advance(setup, state, transition, rng), stats
 
 
-
 def _random_step(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, None]:
     rng, key = jax.random.split(state.rng)
     action = setup.task.action_spec.sample(key, (setup.schedule.num_envs,))
@@ -247,11 +236,9 @@ def _prefill_one(setup: Setup, state: DreamerState) -> DreamerState:
     return state
 
 
-
 # --------------------------------------------------------------------------------------------
 # Learning and the chunk
 # --------------------------------------------------------------------------------------------
-
 
 
 def _update_step(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, dict]:
@@ -266,8 +253,7 @@ def _update_step(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, di
     return state.replace(agent=agent_state, rng=rng, counters=counters), metrics
 
 
-
-def _iteration(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, tuple[dict, dict]]:
+def iteration(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, tuple[dict, dict]]:
     """K collection steps then U updates; episode stats and update metrics summed."""
     schedule = setup.schedule
     state, stats = jax.lax.scan(functools.partial(_policy_step, setup), state, None,
@@ -277,11 +263,10 @@ def _iteration(setup: Setup, state: DreamerState, _) -> tuple[DreamerState, tupl
     return state, jax.tree.map(lambda x: jnp.sum(x, axis=0), (stats, metrics))
 
 
-
 def _chunk_one(setup: Setup, state: DreamerState,
                num_iters: jax.Array) -> tuple[DreamerState, dict]:
     """``num_iters`` iterations (``runtime.chunk.run_iterations``)."""
-    return run_iterations(functools.partial(_iteration, setup), state, num_iters,
+    return run_iterations(functools.partial(iteration, setup), state, num_iters,
                           setup.schedule.updates_per_iter)
 
 

@@ -1,34 +1,12 @@
 """The Agent: init, act and update for every method preset.
 
-The interface the training loop (``scaffolder_jax.runtime``) relies on, which any agent must offer
-(``tests/fake_agent.py`` is a minimal one):
-
-- ``Agent(config, obs_spec, action_spec)``; everything below must be jittable and vmappable
-  over a leading seed axis (pure functions of their arguments, no host side effects).
-- ``has_explore_policy``: a static bool, whether a privileged exploration policy π⁺ exists.
-  When it does, the loop alternates π⁺ and π⁻ per env and episode and evaluates both.
-- ``guided``: a static bool for guided observability; the loop
-  then evaluates π⁻ and π⁺ in separate rollouts, since π⁻'s must drop the privileged keys.
-- ``init(key) -> train_state``: every learned quantity as one pytree. The loop keeps it in the
-  run state, shards and checkpoints it whole, and hands it to ``act`` and ``update``.
-- ``initial_carry(batch_size) -> carry``: the acting state between env steps, a pytree whose
-  leaves have a leading ``batch_size`` axis.
-- ``act(train_state, carry, obs, is_first, key, policy, env_step=0) -> (carry, action)``:
-  ``obs`` is the batched observation ``{"target": {...}, "privileged": {...}}`` (leading axis
-  B), ``is_first`` a (B,) bool array (the agent resets its own state there), ``env_step`` the
-  env steps so far. ``policy`` is ``"target"`` (π⁻), ``"explore"`` (π⁺), ``"eval"`` (what the
-  preset deploys) as a static string, or a (B,) bool array, possibly traced, that is True where
-  π⁺ acts; without π⁺ every choice is π⁻. ``action``: float32 (B, action_size), sampled,
-  one-hot for discrete actions.
-- ``update(train_state, batch, key, env_step=0) -> (train_state, metrics)``: ``batch`` is
-  ``replay.sample``'s layout, leaves (B, T, ...): ``obs`` (both streams, no ``log_*`` keys),
-  ``action`` (the action taken at o_t, zero at ``is_last``), ``reward`` (received on arriving
-  at o_t), ``is_first`` (True at index 0), ``is_last``, ``is_terminal``. ``metrics`` is a flat
-  dict of float scalars that must contain ``"nonfinite"`` (> 0: the update was discarded,
-  its parameters unchanged); the loop averages every metric over a chunk.
-
-``values(train_state, carry)`` (the critics' values of the states an acting step left in
-``carry``) serves the learning tests, not the loop.
+It offers what the runtime asks of an agent (``scaffolder_jax.runtime.config.Agent``;
+``tests/fake_agent.py`` is a minimal one): ``init(key)``, ``initial_carry(batch_size)``,
+``act(train_state, carry, obs, is_first, key, policy, env_step)`` with ``policy`` one of
+``"target"`` (π⁻), ``"explore"`` (π⁺), ``"eval"`` (what the preset deploys) or a (B,) bool mask
+where π⁺ acts, and ``update(train_state, batch, key, env_step) -> (train_state, metrics)`` on
+``replay.sample``'s layout, whose ``metrics["nonfinite"] > 0`` says the update was discarded.
+``values(train_state, carry)`` serves the learning tests.
 
 The preset's switches (config.MethodConfig) decide which networks exist:
 
@@ -41,25 +19,16 @@ The preset's switches (config.MethodConfig) decide which networks exist:
   ``full_policy_rollout_every == 0``.
 - ``td_probe`` (analysis only, NLI presets): ``probe_critic``, a critic on s⁻ alone trained on
   π⁻'s rollouts in the target WM with R⁻ and C⁻, DreamerV3's way; nothing else reads it
-  (scaffolder_jax/td_lambda.py compares its λ-return with NLI's).
+  (scaffolder_jax/dreamer/td_lambda.py compares its λ-return with NLI's).
 
 One update (docs/algorithm.md §4.1) is one pure function: world-model step, start states, π⁺ step,
 π⁻ step, v⁺ step, v step. If any loss or gradient is non-finite the whole update is discarded (the
 old state is kept, ``skipped`` counts it) and ``metrics["nonfinite"]`` is 1.
 
-Four implementation choices keep the compiled program small (XLA compile time grows with the
-number of kernels, and so does GPU launch overhead):
-- all randomness of one update (or one acting step) comes from a single uniform draw
-  (``dists.uniform_noise``); samplers take that noise instead of PRNG keys;
-- each optimiser works on its parameter group flattened into one vector (``ravel_pytree``), so
-  clip + Adam is a handful of kernels instead of a dozen per leaf; optimiser states are flat;
-- the finite check is computed once, behind an optimisation barrier (``_commit``);
-- where π⁺ and π⁻ both imagine in the scaffolded WM, one scan rolls out both
-  (``fuses_actor_steps``).
-
-The update's pieces run under named scopes (``UPDATE_PHASES``), which XLA keeps in every op's
-metadata, so a profile can say which piece each kernel's time belongs to
-(benchmarks/update_profile.py). Scopes change no op.
+The update stays a small compiled program (docs/architecture.md): one uniform draw for all
+its randomness, flat optimiser states, the finite check once behind an optimisation barrier
+(``_commit``), one rollout scan for π⁺ and π⁻ where both imagine in the scaffolded WM
+(``fuses_actor_steps``), and named scopes per piece (``update.UPDATE_PHASES``).
 """
 
 from __future__ import annotations
@@ -67,61 +36,28 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import optax
-from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from envs_mjx.core import ActionSpec, ObsSpec
-from scaffolder_jax import config as config_lib, dists, rssm as rssm_lib
-from scaffolder_jax.behavior import (FULL_STATE, TARGET_STATE, Actor, Critic, actor_loss, bc_loss,
-                                     critic_loss, input_size, lambda_returns, named_state,
-                                     slow_update, state_input)
-from scaffolder_jax.config import AgentConfig, OptConfig, validate_method, validate_td_probe
-from scaffolder_jax.imagine import (imagine, imagine_nested, imagine_nested_and_full,
-                                    imagine_noise_shapes, nested_noise_shapes)
-from scaffolder_jax.world_model import WorldModel, compute_dtype, select_keys
+from scaffolder_jax import dists
+from scaffolder_jax.dreamer import config as config_lib
+from scaffolder_jax.dreamer import rssm as rssm_lib
+from scaffolder_jax.dreamer.behavior import (FULL_STATE, TARGET_STATE, Actor, Critic, actor_loss,
+                                             critic_loss, input_size, named_state, slow_update,
+                                             state_input)
+from scaffolder_jax.dreamer.actor_losses import explore_actor_loss, target_actor_loss
+from scaffolder_jax.dreamer.config import AgentConfig, validate_method, validate_td_probe
+from scaffolder_jax.dreamer.imagine import (imagine_nested_and_full, imagine_noise_shapes,
+                                            nested_noise_shapes)
+from scaffolder_jax.dreamer.td_lambda import probe_trajectory
+from scaffolder_jax.dreamer.update import (CRITIC_OF, CRITICS, PROBE_INIT_TAG, TrainState,
+                                           all_finite, flatten_shapes, flatten_starts,
+                                           make_optimizer, nest_noise, phase, prefixed,
+                                           record_actor, weighted_total)
+from scaffolder_jax.dreamer.world_model import WorldModel, compute_dtype, select_keys
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient
-
-# The named scopes of one update, outermost first where they nest: the world-model step
-# (encode, observe, the heads' losses, their optimiser steps), each actor step (imagine, then
-# the critic's values and the actor loss; "actors" where both share one rollout scan), each
-# critic step (the probe critic's with its own rollout, ``td_probe``), and the final commit.
-UPDATE_PHASES = ("world_models", "encode", "observe", "wm_losses", "full_wm_losses",
-                 "actor", "full_actor", "actors", "imagine", "actor_loss", "critic",
-                 "full_critic", "probe_critic", "optimizer", "commit")
-
-# Folded into the update key for the probe critic's rollout noise (``td_probe``). A key of its
-# own, not a new name in the update's one draw, because every other network must train exactly
-# as without the probe: a longer draw keeps the numbers of a shorter one only under
-# jax_threefry_partitionable (the default); without it every number changes.
-PROBE_NOISE_TAG = 0x7D1A
-# Folded into the init key for the probe critic's initial parameters, for the same reason: the
-# other networks' keys come from one split that must not change.
-PROBE_INIT_TAG = 0x7D1B
-
-
-def phase(name: str):
-    """The named scope of one piece of the update (``UPDATE_PHASES``)."""
-    if name not in UPDATE_PHASES:
-        raise ValueError(f"unknown update phase {name!r}; valid: {', '.join(UPDATE_PHASES)}")
-    return jax.named_scope(name)
-
-
-@struct.dataclass
-class TrainState:
-    params: dict          # wm, [full_wm], actor, critic, [full_actor, full_critic], [probe_critic]
-    slow: dict            # slow critics: critic, [full_critic], [probe_critic]
-    opt: dict             # optax states: model, [full_model], actor, critic, [full_*]
-    retnorm: dict         # return normalisers: actor, [full_actor]
-    updates: jax.Array    # int32: applied updates
-    skipped: jax.Array    # int32: updates discarded because something was non-finite
-
-
-def make_optimizer(config: OptConfig) -> optax.GradientTransformation:
-    """Global-norm clip → Adam(β 0.9, 0.999) → constant learning rate (docs/algorithm.md §3.6)."""
-    return optax.chain(optax.clip_by_global_norm(config.clip),
-                       optax.adam(config.lr, b1=0.9, b2=0.999, eps=config.eps))
 
 
 def fuses_actor_steps(config: AgentConfig) -> bool:
@@ -131,21 +67,6 @@ def fuses_actor_steps(config: AgentConfig) -> bool:
     has_explore_policy = method.arch == "dual" and method.full_policy_rollout_every > 0
     return (config.imag_fused and has_explore_policy and method.train_policy_in_full_wm
             and not method.bc_weight)
-
-
-def _all_finite(tree) -> jax.Array:
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
-
-
-def _flatten_starts(tree):
-    """(B, T, ...) → (B·T, ...): every replay step is an imagination start
-    (docs/algorithm.md §4.1, step 3)."""
-    return jax.tree.map(lambda x: sg(x.reshape((-1,) + x.shape[2:])), tree)
-
-
-def _prefixed(metrics: dict, prefix: str) -> dict:
-    return {f"{prefix}{k}": v for k, v in metrics.items()}
 
 
 class Agent:
@@ -362,7 +283,7 @@ class Agent:
         post, prior_logit = outs[0]
         with phase("wm_losses"):
             losses = self.wm.losses(wm_params, data, post, prior_logit, priv_keep)
-            total, metrics = _weighted_total(losses, self.wm.loss_scales(), "loss/")
+            total, metrics = weighted_total(losses, self.wm.loss_scales(), "loss/")
         aux = {"post": post}
         if self.dual:
             full_params = model_params["full_wm"]
@@ -375,7 +296,7 @@ class Agent:
                     full_losses["embed"] = self.full_wm.embed_loss(full_params, full_post,
                                                                    embeds[0])
                     full_scales["embed"] = self.config.loss_scales.embed
-                full_total, full_metrics = _weighted_total(full_losses, full_scales,
+                full_total, full_metrics = weighted_total(full_losses, full_scales,
                                                            "loss/full_")
             total = total + full_total
             metrics.update(full_metrics)
@@ -387,7 +308,7 @@ class Agent:
         """One training update (docs/algorithm.md §4.1) → (train_state, metrics)."""
         ts = train_state
         data = self.preprocess(batch)
-        noise = _nest(dists.uniform_noise(key,
+        noise = nest_noise(dists.uniform_noise(key,
                                           self.update_noise_shapes(*data["is_first"].shape)))
         metrics, grads_norms = {}, {}
         priv_keep = None
@@ -410,7 +331,7 @@ class Agent:
                                                                 ts.opt[name])
                 params.update(new)
         metrics.update(wm_metrics)
-        starts = _flatten_starts(aux)
+        starts = flatten_starts(aux)
         terminal = data["is_terminal"].reshape(-1)
 
         # 3-5. Actors (each trajectory generated once, with the pre-update actor), then critics.
@@ -422,17 +343,17 @@ class Agent:
             retnorm.update(new_retnorm)
         else:
             if self.has_explore_policy:
-                loss_fn = lambda p: self._full_actor_loss(  # noqa: E731
+                loss_fn = lambda p: explore_actor_loss(self,   # noqa: E731
                     p, params, starts, terminal, ts.retnorm["full_actor"], noise["full_imag"])
                 trajs["full_critic"], retnorm["full_actor"] = self._actor_step(
                     "full_actor", loss_fn, params, opt, metrics, grads_norms)
-            loss_fn = lambda p: self._actor_loss(p, params, starts, terminal,  # noqa: E731
+            loss_fn = lambda p: target_actor_loss(self, p, params, starts, terminal,  # noqa: E731
                                                  ts.retnorm["actor"], noise["imag"])
             trajs["critic"], retnorm["actor"] = self._actor_step("actor", loss_fn, params, opt,
                                                                  metrics, grads_norms)
         if self.probe_critic is not None:
             # π⁻ as it generated the other critics' trajectories: before its update.
-            trajs["probe_critic"] = self._probe_trajectory(params, ts.params["actor"], starts,
+            trajs["probe_critic"] = probe_trajectory(self, params, ts.params["actor"], starts,
                                                            terminal, key, metrics)
         slow = dict(ts.slow)
         for name, (traj, returns) in trajs.items():
@@ -453,7 +374,7 @@ class Agent:
             shapes["imag"] = nested_noise_shapes(self.wm, starts, horizon)
         else:
             shapes["imag"] = imagine_noise_shapes(self.wm, starts, horizon)
-        return _flatten_shapes(shapes)
+        return flatten_shapes(shapes)
 
     def _apply(self, name: str, params, grads, opt_state):
         """One optimiser step on the flattened params: a handful of kernels instead of a dozen
@@ -472,7 +393,7 @@ class Agent:
                 loss_fn, has_aux=True)(params[name])
             params[name], opt[name], grads_norms[name] = self._apply(name, params[name], grads,
                                                                      opt[name])
-        _record_actor(name, loss, mets, metrics)
+        record_actor(name, loss, mets, metrics)
         return (jax.tree.map(sg, traj), returns), retnorm
 
     def _actor_pair_step(self, params, starts, terminal, retnorms, noise, opt, metrics,
@@ -495,7 +416,7 @@ class Agent:
             outs = {}
             with phase("actor_loss"):
                 for name, (traj, dist, rewards) in zip(names, (full, nested)):
-                    critic = _CRITIC_OF[name]
+                    critic = CRITIC_OF[name]
                     values = getattr(self, critic).mean(params[critic], traj)
                     loss, (returns, retnorm, mets) = actor_loss(
                         getattr(self, name), cfg, traj, dist, rewards, values, retnorms[name])
@@ -511,8 +432,8 @@ class Agent:
         trajs, new_retnorms = {}, {}
         for name in names:
             loss, traj, returns, retnorm, mets = outs[name]
-            _record_actor(name, loss, mets, metrics)
-            trajs[_CRITIC_OF[name]] = (jax.tree.map(sg, traj), returns)
+            record_actor(name, loss, mets, metrics)
+            trajs[CRITIC_OF[name]] = (jax.tree.map(sg, traj), returns)
             new_retnorms[name] = retnorm
         return trajs, new_retnorms
 
@@ -528,67 +449,7 @@ class Agent:
             slow[name] = slow_update(slow[name], params[name], updates, c.slow_fraction,
                                      c.slow_update_every)
         metrics[f"loss/{name}"] = loss
-        metrics.update(_prefixed(mets, f"{name}/"))
-
-    def _probe_trajectory(self, params, actor_params, starts, terminal, key, metrics):
-        """``td_probe``: π⁻ rolled out in the target WM from the target posteriors, with R⁻,
-        C⁻ and the probe critic's own values (DreamerV3's imagination) → (traj, λ-returns).
-        Its noise comes from a key of its own (``PROBE_NOISE_TAG``)."""
-        cfg, horizon = self.config, self.config.imag_horizon
-        noise = dists.uniform_noise(jax.random.fold_in(key, PROBE_NOISE_TAG),
-                                    imagine_noise_shapes(self.wm, terminal.shape[0], horizon))
-        with phase("probe_critic"), phase("imagine"):
-            traj, _, rewards = imagine(self.wm, params["wm"], self.actor, actor_params,
-                                       starts["post"], terminal, horizon, noise, "",
-                                       cfg.discount)
-        traj = jax.tree.map(sg, traj)
-        values = self.probe_critic.mean(params["probe_critic"], traj)
-        returns = sg(lambda_returns(sg(rewards), values, traj["cont"], cfg.discount,
-                                    cfg.return_lambda, unroll=horizon))
-        metrics["probe_critic/return_mean"] = returns.mean()
-        return traj, returns
-
-    def _full_actor_loss(self, actor_params, params, starts, terminal, retnorm, noise):
-        """π⁺: standard imagination in the scaffolded WM with R⁺, C⁺, v⁺
-        (docs/algorithm.md §4.3)."""
-        cfg = self.config
-        with phase("imagine"):
-            traj, dist, rewards = imagine(self.full_wm, params["full_wm"], self.full_actor,
-                                          actor_params, starts["full_post"], terminal,
-                                          cfg.imag_horizon, noise, "full_", cfg.discount)
-        with phase("actor_loss"):
-            values = self.full_critic.mean(params["full_critic"], traj)
-            loss, (returns, retnorm, mets) = actor_loss(self.full_actor, cfg, traj, dist,
-                                                        rewards, values, retnorm)
-        return loss, (traj, returns, retnorm, mets)
-
-    def _actor_loss(self, actor_params, params, starts, terminal, retnorm, noise):
-        """π⁻: NLI (scaffolded dynamics, R⁺, C⁺, v(s⁻, s⁺)) or plain imagination in the target
-        WM; plus the BC term for dreamerv3_bc."""
-        cfg, method = self.config, self.method
-        with phase("imagine"):
-            if self.dual and method.train_policy_in_full_wm:
-                traj, dist, rewards = imagine_nested(
-                    self.wm, params["wm"], self.full_wm, params["full_wm"], self.actor,
-                    actor_params, starts["post"], starts["full_post"], terminal,
-                    cfg.imag_horizon, noise, cfg.discount)
-            else:
-                traj, dist, rewards = imagine(self.wm, params["wm"], self.actor, actor_params,
-                                              starts["post"], terminal, cfg.imag_horizon,
-                                              noise, "", cfg.discount)
-        with phase("actor_loss"):
-            values = self.critic.mean(params["critic"], traj)
-            loss, (returns, retnorm, mets) = actor_loss(self.actor, cfg, traj, dist, rewards,
-                                                        values, retnorm)
-        if method.bc_weight:
-            teacher_input = state_input(named_state(starts["full_post"], "full_"), FULL_STATE)
-            teacher = self.full_actor.mode(self.full_actor.dist(params["full_actor"],
-                                                                teacher_input))
-            bc = bc_loss(self.actor, actor_params,
-                         state_input(named_state(starts["post"]), TARGET_STATE), teacher)
-            mets["loss/bc"] = bc
-            loss = loss + method.bc_weight * bc
-        return loss, (traj, returns, retnorm, mets)
+        metrics.update(prefixed(mets, f"{name}/"))
 
     def _commit(self, ts: TrainState, params, slow, opt, retnorm, metrics, grads_norms):
         """Apply the update only if every loss and gradient is finite."""
@@ -598,7 +459,7 @@ class Agent:
             # it XLA copies the check, with the last scalar ops of every loss it reads, into
             # each fusion that selects a parameter leaf, about a third of the update's
             # instructions (benchmarks/results/LEARNED.md).
-            finite = jax.lax.optimization_barrier(_all_finite((losses, grads_norms)))
+            finite = jax.lax.optimization_barrier(all_finite((losses, grads_norms)))
             metrics.update({f"grad_norm/{k}": v for k, v in grads_norms.items()})
             metrics["nonfinite"] = 1.0 - finite.astype(f32)
             candidate = (params, slow, opt, retnorm)
@@ -613,41 +474,3 @@ class Agent:
         return new_ts, metrics
 
 
-_CRITIC_OF = {"actor": "critic", "full_actor": "full_critic"}
-CRITICS = ("critic", "full_critic", "probe_critic")  # those that exist carry slow copies
-
-
-def _record_actor(name: str, loss, mets: dict, metrics: dict) -> None:
-    """An actor step's loss and metrics under its name (loss terms keep theirs)."""
-    metrics[f"loss/{name}"] = loss
-    metrics.update({k if k.startswith("loss/") else f"{name}/{k}": v for k, v in mets.items()})
-
-
-def _flatten_shapes(shapes: dict) -> dict:
-    """Nested {name: shape | {name: shape}} → flat {"a/b": shape} for uniform_noise."""
-    flat = {}
-    for name, value in shapes.items():
-        if isinstance(value, dict):
-            flat.update({f"{name}/{k}": v for k, v in value.items()})
-        else:
-            flat[name] = value
-    return flat
-
-
-def _nest(flat: dict) -> dict:
-    nested = {}
-    for name, value in flat.items():
-        head, _, tail = name.partition("/")
-        if tail:
-            nested.setdefault(head, {})[tail] = value
-        else:
-            nested[head] = value
-    return nested
-
-
-def _weighted_total(losses: dict, scales: dict, prefix: str):
-    """mean_{b,t}(Σ scale · loss) and per-term means as metrics."""
-    if set(losses) != set(scales):
-        raise ValueError(f"loss terms {sorted(losses)} != scales {sorted(scales)}")
-    total = jnp.mean(sum(scales[k] * losses[k] for k in losses))
-    return total, {f"{prefix}{k}": jnp.mean(v) for k, v in losses.items()}

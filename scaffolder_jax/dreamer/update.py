@@ -1,0 +1,112 @@
+"""The pieces of one Dreamer update that need no agent: its state, optimisers, named scopes,
+the finite check, the layout of its one noise draw and the weighted loss totals."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from scaffolder_jax.dreamer.config import OptConfig
+
+sg = jax.lax.stop_gradient
+
+
+# The named scopes of one update, outermost first where they nest: the world-model step
+# (encode, observe, the heads' losses, their optimiser steps), each actor step (imagine, then
+# the critic's values and the actor loss; "actors" where both share one rollout scan), each
+# critic step (the probe critic's with its own rollout, ``td_probe``), and the final commit.
+UPDATE_PHASES = ("world_models", "encode", "observe", "wm_losses", "full_wm_losses",
+                 "actor", "full_actor", "actors", "imagine", "actor_loss", "critic",
+                 "full_critic", "probe_critic", "optimizer", "commit")
+
+
+# Folded into the update key for the probe critic's rollout noise (``td_probe``). A key of its
+# own, not a new name in the update's one draw, because every other network must train exactly
+# as without the probe: a longer draw keeps the numbers of a shorter one only under
+# jax_threefry_partitionable (the default); without it every number changes.
+PROBE_NOISE_TAG = 0x7D1A
+# Folded into the init key for the probe critic's initial parameters, for the same reason: the
+# other networks' keys come from one split that must not change.
+PROBE_INIT_TAG = 0x7D1B
+
+
+def phase(name: str):
+    """The named scope of one piece of the update (``UPDATE_PHASES``)."""
+    if name not in UPDATE_PHASES:
+        raise ValueError(f"unknown update phase {name!r}; valid: {', '.join(UPDATE_PHASES)}")
+    return jax.named_scope(name)
+
+
+@struct.dataclass
+class TrainState:
+    params: dict          # wm, [full_wm], actor, critic, [full_actor, full_critic], [probe_critic]
+    slow: dict            # slow critics: critic, [full_critic], [probe_critic]
+    opt: dict             # optax states: model, [full_model], actor, critic, [full_*]
+    retnorm: dict         # return normalisers: actor, [full_actor]
+    updates: jax.Array    # int32: applied updates
+    skipped: jax.Array    # int32: updates discarded because something was non-finite
+
+
+def make_optimizer(config: OptConfig) -> optax.GradientTransformation:
+    """Global-norm clip → Adam(β 0.9, 0.999) → constant learning rate (docs/algorithm.md §3.6)."""
+    return optax.chain(optax.clip_by_global_norm(config.clip),
+                       optax.adam(config.lr, b1=0.9, b2=0.999, eps=config.eps))
+
+
+def all_finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
+
+
+def flatten_starts(tree):
+    """(B, T, ...) → (B·T, ...): every replay step is an imagination start
+    (docs/algorithm.md §4.1, step 3)."""
+    return jax.tree.map(lambda x: sg(x.reshape((-1,) + x.shape[2:])), tree)
+
+
+def prefixed(metrics: dict, prefix: str) -> dict:
+    return {f"{prefix}{k}": v for k, v in metrics.items()}
+
+
+CRITIC_OF = {"actor": "critic", "full_actor": "full_critic"}
+
+
+CRITICS = ("critic", "full_critic", "probe_critic")  # those that exist carry slow copies
+
+
+def record_actor(name: str, loss, mets: dict, metrics: dict) -> None:
+    """An actor step's loss and metrics under its name (loss terms keep theirs)."""
+    metrics[f"loss/{name}"] = loss
+    metrics.update({k if k.startswith("loss/") else f"{name}/{k}": v for k, v in mets.items()})
+
+
+def flatten_shapes(shapes: dict) -> dict:
+    """Nested {name: shape | {name: shape}} → flat {"a/b": shape} for uniform_noise."""
+    flat = {}
+    for name, value in shapes.items():
+        if isinstance(value, dict):
+            flat.update({f"{name}/{k}": v for k, v in value.items()})
+        else:
+            flat[name] = value
+    return flat
+
+
+def nest_noise(flat: dict) -> dict:
+    nested = {}
+    for name, value in flat.items():
+        head, _, tail = name.partition("/")
+        if tail:
+            nested.setdefault(head, {})[tail] = value
+        else:
+            nested[head] = value
+    return nested
+
+
+def weighted_total(losses: dict, scales: dict, prefix: str):
+    """mean_{b,t}(Σ scale · loss) and per-term means as metrics."""
+    if set(losses) != set(scales):
+        raise ValueError(f"loss terms {sorted(losses)} != scales {sorted(scales)}")
+    total = jnp.mean(sum(scales[k] * losses[k] for k in losses))
+    return total, {f"{prefix}{k}": jnp.mean(v) for k, v in losses.items()}

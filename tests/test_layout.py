@@ -1,0 +1,67 @@
+"""The layout's two rules: modules reach each other through public names only, and no file of
+the learning system grows past what one reader can hold."""
+
+import ast
+import pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PACKAGES = ("scaffolder_jax", "envs_mjx", "experiments", "benchmarks", "tests")
+MAX_LINES = 500
+
+
+def python_files(*packages: str) -> list[pathlib.Path]:
+    return sorted(p for package in packages for p in (ROOT / package).rglob("*.py"))
+
+
+def is_private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def project_module_aliases(tree: ast.Module) -> set[str]:
+    """Names bound to a module of this project (``import a.b as c``, ``from a import b``)."""
+    aliases = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] in PACKAGES:
+                    aliases.add(alias.asname or alias.name.split(".")[0])
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            if node.module.split(".")[0] in PACKAGES:
+                for alias in node.names:
+                    if (ROOT / node.module.replace(".", "/") / f"{alias.name}.py").exists():
+                        aliases.add(alias.asname or alias.name)
+    return aliases
+
+
+def private_reaches(source: str, where: str) -> list[str]:
+    """``from m import _x`` and ``m._x`` for a project module ``m``, as ``file:line name``."""
+    tree = ast.parse(source, where)
+    modules = project_module_aliases(tree)
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            found += [f"{where}:{node.lineno} {alias.name}" for alias in node.names
+                      if is_private(alias.name)]
+        elif (isinstance(node, ast.Attribute) and is_private(node.attr)
+              and isinstance(node.value, ast.Name) and node.value.id in modules):
+            found.append(f"{where}:{node.lineno} {node.value.id}.{node.attr}")
+    return found
+
+
+def test_no_module_reaches_another_modules_private_names():
+    found = [hit for path in python_files(*PACKAGES)
+             for hit in private_reaches(path.read_text(), str(path.relative_to(ROOT)))]
+    assert not found, "private names used outside their module: " + ", ".join(found)
+
+
+def test_no_file_of_the_learning_system_exceeds_500_lines():
+    long = {str(p.relative_to(ROOT)): n for p in python_files("scaffolder_jax")
+            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert not long, f"files over {MAX_LINES} lines (split them by concern): {long}"
+
+
+def test_the_private_name_check_sees_both_forms():
+    sample = ("from scaffolder_jax.runtime import chunk\nfrom scaffolder_jax.nets import _hidden\n"
+              "chunk._iteration\nchunk.__doc__\nlocal._allowed\n")
+    hits = private_reaches(sample, "sample.py")
+    assert [h.split(" ")[1] for h in hits] == ["_hidden", "chunk._iteration"]
