@@ -26,10 +26,9 @@ import numpy as np
 
 from benchmarks import common
 from envs_mjx import registry
-from experiments.run import UsageError, apply_dotted
+from experiments.settings import TASK_SETTINGS, UsageError, agent_config, apply_dotted
 from scaffolder_jax.dreamer.agent import Agent
-from scaffolder_jax.dreamer.config import (TASK_SETTINGS, AgentConfig, apply_overrides,
-                                           make_agent_config, resolve_unroll)
+from scaffolder_jax.dreamer.config import AgentConfig, apply_overrides, resolve_unroll
 
 COLUMNS = ["env", "method", "size", "seeds", "precision", "compile_s", "update_ms",
            "updates_per_s", "act_ms", "peak_mem_gb"]
@@ -71,7 +70,7 @@ def compiled_update(env_name, method, size, seeds, precision, overrides=()):
     takes them (``("agent.rssm.unroll", "4")``). Returns (env, config, agent, update, (states,
     batch, keys, env_steps), compile_s): ``update(*args)`` runs one update of every seed."""
     env = registry.make(env_name)
-    config = make_agent_config(method, size, task=env_name if env_name in TASK_SETTINGS else None)
+    config = agent_config(method, size, task=env_name if env_name in TASK_SETTINGS else None)
     config = apply_overrides(config, {"precision": precision})
     tree = _AgentTree(config)
     for key, text in overrides:

@@ -152,13 +152,13 @@ def part_lowerings(setup) -> dict:
 
 def main(argv=None) -> int:
     from benchmarks.throughput import experiment_argv
-    from experiments import run as run_cli
+    from experiments import experiment as experiment_lib
 
     argv = sys.argv[1:] if argv is None else argv
     args, parts, extra = parse(argv)
-    experiment = run_cli.parse_args(experiment_argv(
+    experiment = experiment_lib.parse_args(experiment_argv(
         args, args.method, args.size, args.train_ratio, args.seeds, args.num_envs, extra))
-    setup = run_cli.build(experiment)
+    setup = experiment_lib.build(experiment)
     lowerings = part_lowerings(setup)
     records = []
     for part in parts:

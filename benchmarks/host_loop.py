@@ -12,7 +12,7 @@ copied to the device. Updates are the SAME jitted ``Agent.update`` as the fused 
 schedule (``loop.make_schedule``: every K batched env steps, U updates), so the only difference
 from ``make_train_chunk`` is where the loop, the replay and the data live.
 
-The experiment is built through ``experiments.run.parse_args`` (with ``--run.train_ratio=`` and
+The experiment is built through ``experiments.experiment.parse_args`` (with ``--run.train_ratio=`` and
 ``--run.num_envs=`` overrides and any further dotted override given here), so model and env are
 exactly what the fused training run would use; one seed.
 
@@ -44,7 +44,7 @@ import jax
 import numpy as np
 
 from benchmarks import common
-from experiments import run as run_cli
+from experiments import experiment as experiment_lib
 from scaffolder_jax.dreamer import replay as replay_lib
 from scaffolder_jax.runtime.chunk import full_chunk, host_counters, make_prefill, make_train_chunk
 from scaffolder_jax.runtime.config import Setup
@@ -339,10 +339,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.seconds <= 0 or args.warmup_iters < 1:
         parser.error(f"--seconds must be > 0 and --warmup_iters >= 1, got {args.seconds}, "
                      f"{args.warmup_iters}")
-    experiment = run_cli.parse_args(experiment_argv(args, dotted))
+    experiment = experiment_lib.parse_args(experiment_argv(args, dotted))
     if len(experiment.run.seeds) != 1:
         parser.error(f"this benchmark times one seed; got run.seeds={experiment.run.seeds}")
-    setup = run_cli.build(experiment)
+    setup = experiment_lib.build(experiment)
     path = common.results_path(args.out)
     base = base_record(experiment, setup, common.command_line(argv, "benchmarks.host_loop"))
     host = {**base, "arch": "host", **measure_host(setup, args.seconds, args.warmup_iters),

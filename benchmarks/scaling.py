@@ -79,13 +79,13 @@ def device_count(requested: int) -> int:
 
 def measure_layout(args, extra, seeds: int, devices: int, env_devices: int) -> dict:
     """One ``throughput.measure`` of ``seeds`` seeds sharded over ``devices`` devices."""
-    from experiments import run as run_cli
+    from experiments import experiment as experiment_lib
 
     argv = throughput.experiment_argv(args, args.method, args.size, args.train_ratio, seeds,
                                       args.num_envs, extra)
     argv += [f"--devices={devices}", f"--run.env_devices={env_devices}"]
-    experiment = run_cli.parse_args(argv)
-    setup = run_cli.build(experiment)
+    experiment = experiment_lib.parse_args(argv)
+    setup = experiment_lib.build(experiment)
     result = throughput.measure(setup, args.chunks)
     used = jax.devices()[:devices]
     return {"date": time.strftime("%Y-%m-%d", time.gmtime()), "card": common.card_name(),

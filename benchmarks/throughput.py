@@ -154,7 +154,7 @@ def measure(setup, num_chunks: int) -> dict:
 
 
 def main(argv=None) -> int:
-    from experiments import run as run_cli
+    from experiments import experiment as experiment_lib
 
     argv = sys.argv[1:] if argv is None else argv
     args, extra = parse(argv)
@@ -162,9 +162,9 @@ def main(argv=None) -> int:
     grid = itertools.product(_split(args.method), _split(args.size), _split(args.train_ratio),
                              _split(args.seeds), _split(args.num_envs))
     for method, size, ratio, seeds, num_envs in grid:
-        experiment = run_cli.parse_args(
+        experiment = experiment_lib.parse_args(
             experiment_argv(args, method, size, ratio, seeds, num_envs, extra))
-        setup = run_cli.build(experiment)
+        setup = experiment_lib.build(experiment)
         with common.compile_cache_counts() as cache:
             result = measure(setup, args.chunks)
         record = {

@@ -99,14 +99,14 @@ def update_pieces(setup) -> dict:
 
 
 def main(argv=None) -> int:
-    from experiments import run as run_cli
+    from experiments import experiment as experiment_lib
 
     args, extra = parse(sys.argv[1:] if argv is None else argv)
     records = []
     for method in [m.strip() for m in args.method.split(",") if m.strip()]:
-        experiment = run_cli.parse_args(experiment_argv(args, method, args.size, args.train_ratio,
+        experiment = experiment_lib.parse_args(experiment_argv(args, method, args.size, args.train_ratio,
                                                         1, args.num_envs, extra))
-        setup = run_cli.build(experiment)
+        setup = experiment_lib.build(experiment)
         record = {"date": common.utc_date(), "card": common.card_name(),
                   "bench": "update_flops", "env": args.env, "method": method,
                   "size": experiment.size, **update_pieces(setup),

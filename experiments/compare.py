@@ -52,7 +52,6 @@ import yaml
 from envs_mjx import registry
 from experiments import settings
 from experiments.summarize import episodes_by_step, read_jsonl, scores_by_step
-from scaffolder_jax.dreamer import config as agent_config_lib
 from scaffolder_jax.runtime.logger import standard_error
 
 LOW, HIGH = "dreamerv3", "dreamerv3_privileged"  # the normalisation's 0 and 1
@@ -574,7 +573,7 @@ def _logdir_of(command: list[str]) -> str:
 
 
 def valid_envs() -> list[str]:
-    return [env for env in registry.list_envs() if env in agent_config_lib.TASK_SETTINGS]
+    return [env for env in registry.list_envs() if env in settings.TASK_SETTINGS]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,9 +1,236 @@
-"""What the experiments know about methods and tasks, apart from the learners."""
+"""What the experiments know about tasks and methods, apart from the learners: the per-task
+table (docs/algorithm.md §11) and the resolution of a task into its run and agent configs.
+
+The learners know no task names: ``scaffolder_jax.dreamer.config.make_agent_config`` takes the
+fields a task sets, ``runtime.config.RunConfig`` the run settings; this module fills both from
+``TASK_SETTINGS``.
+"""
 
 from __future__ import annotations
 
-from scaffolder_jax.dreamer.config import METHODS
-from scaffolder_jax.ppo.config import MODEL_FREE_METHODS
+import dataclasses
+import math
+import types
+import typing
+from typing import Any
+
+import yaml
+
+from scaffolder_jax.dreamer.config import METHODS, AgentConfig, make_agent_config
+from scaffolder_jax.ppo.config import MODEL_FREE_BUDGET, MODEL_FREE_ENVS, MODEL_FREE_METHODS
+from scaffolder_jax.runtime.config import RunConfig
 
 # Every method the run command trains: the DreamerV3 presets, then the model-free baselines.
 ALL_METHODS = METHODS + MODEL_FREE_METHODS
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSettings:
+    size: str
+    train_ratio: int
+    budget: int
+    horizon: int = 333
+    replay_size: int = 1_000_000
+    eval_every: int = 15_000
+    eval_episodes: int = 15
+    # Parallel envs per seed. The paper collects with ``paper_num_envs``; on an accelerator an
+    # MJX task then waits on env latency (every batched step is 20 sequential physics
+    # substeps, whatever the batch), so those tasks default to many envs at the same train
+    # ratio: the updates per env step are unchanged, only fewer sequential env steps run per
+    # update. ``--configs=paper_envs`` restores the paper's count.
+    num_envs: int = 4
+    paper_num_envs: int = 4
+    expl_until: int = 0
+    batch_size: int = 16
+    batch_length: int = 64
+    imag_horizon: int = 15
+    encoder_mlp_units: int = 1024   # noisy_monkey: 256 (dual_encoder.mlp_units)
+
+    @property
+    def effective_replay_size(self) -> int:
+        """The replay never holds more than the budget (docs/algorithm.md §11)."""
+        return min(self.replay_size, self.budget)
+
+
+# MJX tasks: many envs for a train ratio of 16 (one update every 64 env steps), fewer for 512
+# (one every 2), so that stepping the env is a small share of each update's time.
+WIDE_ENVS = {16: 256, 512: 64}
+
+
+def mjx_task(size: str, train_ratio: int, budget: int, **settings) -> TaskSettings:
+    return TaskSettings(size, train_ratio, budget, num_envs=WIDE_ENVS[train_ratio], **settings)
+
+
+TASK_SETTINGS: dict[str, TaskSettings] = {
+    "blind_pick": mjx_task("small", 512, 500_000),
+    "blind_locomotion": mjx_task("small", 512, 500_000),
+    "blind_deaf_piano": mjx_task("large", 512, 500_000, horizon=6),
+    "blind_pen": mjx_task("large", 16, 5_000_000),
+    "blind_cube": mjx_task("large", 16, 5_000_000),
+    "noisy_monkey": mjx_task("large", 16, 5_000_000, paper_num_envs=1, encoder_mlp_units=256),
+    "wrist_pick_place": mjx_task("small", 512, 250_000),
+    "occluded_pick_place": mjx_task("small", 512, 250_000),
+    "visual_pen": mjx_task("large", 16, 1_000_000, replay_size=500_000, expl_until=500_000),
+    "visual_cube": mjx_task("large", 16, 1_000_000, replay_size=500_000),
+    "blind_nav": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
+    "bumps_2d": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
+    "car_flag": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
+    # Probes (envs_mjx/tasks/probes.py): debug size, a short horizon (γ = 0.9) so that the
+    # constant probe's value shows the discount, many evaluation episodes for success rates.
+    **{name: TaskSettings("debug", 32, 5_000, horizon=10, eval_every=1_000, eval_episodes=64)
+       for name in ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue")},
+}
+
+
+def task_settings_for(task: str | None, **overrides) -> TaskSettings | None:
+    """The task's settings with ``overrides`` (fields of :class:`TaskSettings`); None without a
+    task."""
+    if task is None:
+        if overrides:
+            raise ValueError(f"task settings {sorted(overrides)} given without a task")
+        return None
+    if task not in TASK_SETTINGS:
+        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_SETTINGS)}")
+    settings = TASK_SETTINGS[task]
+    fields = {f.name for f in dataclasses.fields(settings)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown task setting(s) {unknown}; valid: {sorted(fields)}")
+    return dataclasses.replace(settings, **overrides)
+
+
+def agent_config(method: str, size: str | None = None, task: str | None = None,
+                 **task_settings) -> AgentConfig:
+    """The AgentConfig of a DreamerV3 ``method`` at model ``size`` (None: the task's size) for
+    ``task``; ``task_settings`` override fields of its :class:`TaskSettings` (``horizon=6``)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    settings = task_settings_for(task, **task_settings)
+    if settings is None:
+        return make_agent_config(method, size)
+    return make_agent_config(
+        method, size or settings.size, horizon=settings.horizon,
+        imag_horizon=settings.imag_horizon, batch_size=settings.batch_size,
+        batch_length=settings.batch_length, budget=settings.budget,
+        encoder_mlp_units=settings.encoder_mlp_units)
+
+
+def run_config(task: str, model_free: bool = False) -> RunConfig:
+    """The task's run settings; a model-free method runs the paper's 100M env steps over 128
+    envs instead (evaluated every 1% of that budget; train_ratio and replay_size are unused)."""
+    settings = TASK_SETTINGS[task]
+    config = RunConfig(steps=settings.budget, num_envs=settings.num_envs,
+                       train_ratio=float(settings.train_ratio), replay_size=settings.replay_size,
+                       expl_until=settings.expl_until, eval_every=settings.eval_every,
+                       eval_episodes=settings.eval_episodes)
+    if not model_free:
+        return config
+    return dataclasses.replace(config, steps=MODEL_FREE_BUDGET, num_envs=MODEL_FREE_ENVS,
+                               expl_until=0,
+                               eval_every=max(settings.eval_every, MODEL_FREE_BUDGET // 100))
+
+
+# --------------------------------------------------------------------------------------------
+# Dotted overrides (``agent.actor_opt.lr=1e-4``), parsed by field type: the one parser the run
+# command, the comparisons and the benchmarks share
+# --------------------------------------------------------------------------------------------
+
+
+class UsageError(Exception):
+    """Bad command-line input; reported with exit code 2."""
+
+
+def parse_bool(text: str) -> bool:
+    lowered = text.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"{text!r} is not a bool (use true/false)")
+
+
+def parse_int(text: str) -> int:
+    try:
+        return int(text.replace("_", ""))
+    except ValueError:
+        pass
+    try:
+        value = float(text)            # accept 1e6
+    except ValueError:
+        value = math.nan
+    if not value.is_integer():
+        raise ValueError(f"{text!r} is not an integer")
+    return int(value)
+
+
+def parse_typed(text: str, hint):
+    """Parse ``text`` as a value of type ``hint`` (a resolved annotation)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and text.strip().lower() in ("none", "null"):
+            return None
+        errors = []
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return parse_typed(text, option)
+            except (ValueError, TypeError) as error:
+                errors.append(str(error))
+        raise ValueError(f"{text!r} matches none of {hint}: {'; '.join(errors)}")
+    if origin is typing.Literal:
+        if text not in [str(a) for a in args]:
+            raise ValueError(f"{text!r} is not one of {list(args)}")
+        return next(a for a in args if str(a) == text)
+    if origin is tuple or hint is tuple:
+        items = [item.strip() for item in text.split(",") if item.strip()]
+        element = args[0] if args else None
+        return tuple(parse_typed(item, element) if element else yaml.safe_load(item)
+                     for item in items)
+    if hint is bool:
+        return parse_bool(text)
+    if hint is int:
+        return parse_int(text)
+    if hint is float:
+        return float(text)
+    if hint is str:
+        return text
+    if hint is Any or hint is None:
+        # Untyped fields (e.g. key selections "target"/"full" or a list of keys): YAML.
+        return yaml.safe_load(text) if isinstance(text, str) else text
+    raise TypeError(f"cannot parse a value of type {hint}")
+
+
+def _field_hints(node) -> dict:
+    return typing.get_type_hints(type(node))
+
+
+def apply_dotted(tree, dotted: str, value):
+    """``tree`` with the field at ``dotted`` (e.g. ``agent.actor_opt.lr``) replaced. A string
+    value is parsed by the field's type; other values are used as they are."""
+    path = dotted.split(".")
+    node, nodes = tree, []
+    for depth, name in enumerate(path):
+        if not dataclasses.is_dataclass(node):
+            where = ".".join(path[:depth])
+            raise UsageError(f"override --{dotted}: {where} is a value, not a group of fields")
+        names = [f.name for f in dataclasses.fields(node)]
+        if name not in names:
+            where = ".".join(path[:depth]) or "the top level"
+            raise UsageError(f"override --{dotted}: unknown field {name!r} in {where}; valid "
+                             f"fields: {', '.join(names)}")
+        nodes.append(node)
+        node = getattr(node, name)
+    if dataclasses.is_dataclass(node):
+        names = ", ".join(f.name for f in dataclasses.fields(node))
+        raise UsageError(f"override --{dotted}: a group of fields, set one of: {names}")
+    if isinstance(value, str):
+        hint = _field_hints(nodes[-1])[path[-1]]
+        try:
+            value = parse_typed(value, hint)
+        except (ValueError, TypeError) as error:
+            raise UsageError(f"override --{dotted}={value}: {error}") from None
+    try:
+        for parent, name in zip(reversed(nodes), reversed(path)):
+            value = dataclasses.replace(parent, **{name: value})
+    except ValueError as error:  # a config's own validation (e.g. unroll >= 1)
+        raise UsageError(f"override --{dotted}: {error}") from None
+    return value

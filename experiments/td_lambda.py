@@ -35,6 +35,8 @@ import sys
 import numpy as np
 
 from experiments import run as run_cli
+from experiments import experiment as experiment_lib
+from experiments import settings
 from experiments.summarize import read_jsonl
 
 FILE = "td_lambda.jsonl"
@@ -49,7 +51,7 @@ METHOD = "scaffolder"
 
 def integer(text: str) -> int:
     """An integer as experiments.run reads one (1000, 1_000, 1e3)."""
-    return run_cli.parse_typed(text, int)
+    return settings.parse_typed(text, int)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -85,7 +87,7 @@ def parse_args(argv: list[str]):
     run_argv = [*rest, f"--method={METHOD}", "--agent.td_probe=true"]
     if options.every is not None:
         run_argv.append(f"--eval_every={options.every}")
-    experiment = run_cli.parse_args(run_argv)
+    experiment = experiment_lib.parse_args(run_argv)
     if experiment.agent.method.full_policy_rollout_every == 0:
         parser.error("the analysis starts NLI from the real s⁺, which acting computes only "
                      "where π⁺ exists: keep agent.method.full_policy_rollout_every > 0")

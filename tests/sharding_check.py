@@ -85,12 +85,13 @@ def two_chunks(setup, checkpoint_dir=None):
 
 def agent_mode(out: pathlib.Path) -> None:
     from experiments import run as cli
+    from experiments import experiment as experiment_lib
     from scaffolder_jax.runtime.checkpoint import Checkpointer
     from scaffolder_jax.runtime.chunk import full_chunk
     from scaffolder_jax.runtime.seeds import abstract_run_state
 
-    one = cli.build(cli.parse_args(AGENT_ARGS + ["--devices=1"]))
-    four = cli.build(cli.parse_args(AGENT_ARGS))        # default: all visible devices
+    one = experiment_lib.build(experiment_lib.parse_args(AGENT_ARGS + ["--devices=1"]))
+    four = experiment_lib.build(experiment_lib.parse_args(AGENT_ARGS))        # default: all visible devices
     unsharded = two_chunks(one)
     arrays = flat(unsharded["after_first"], "one/after_first")
     sharded = two_chunks(four, out / "ckpt")

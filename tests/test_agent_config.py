@@ -8,8 +8,8 @@ import pytest
 from envs_mjx.core import ActionSpec, KeySpec, ObsSpec, image, vector
 from scaffolder_jax.dreamer import config as cfg_lib
 from scaffolder_jax.dreamer.agent import Agent
-from scaffolder_jax.dreamer.config import (METHODS, TASK_SETTINGS, apply_overrides,
-                                           make_agent_config)
+from experiments.settings import TASK_SETTINGS, agent_config
+from scaffolder_jax.dreamer.config import METHODS, apply_overrides, make_agent_config
 from scaffolder_jax.sizes import SIZES
 
 SPEC = ObsSpec.from_keys(obs=vector(3, "target"), flag=vector(2, "privileged"),
@@ -42,12 +42,12 @@ def test_task_settings_cover_every_task_with_the_spec_values():
 
 
 def test_make_agent_config_applies_task_then_size():
-    piano = make_agent_config("scaffolder", task="blind_deaf_piano")
+    piano = agent_config("scaffolder", task="blind_deaf_piano")
     assert piano.size == "large" and piano.rssm.deter == 2048
     assert piano.discount == pytest.approx(1 - 1 / 6)
-    cube = make_agent_config("scaffolder", task="blind_cube")
+    cube = agent_config("scaffolder", task="blind_cube")
     assert cube.discount == pytest.approx(0.996997, abs=1e-6)
-    monkey = make_agent_config("scaffolder", task="noisy_monkey")
+    monkey = agent_config("scaffolder", task="noisy_monkey")
     # the size overrides deter, but the task's encoder MLP width 256 survives
     # (docs/algorithm.md §10)
     assert monkey.rssm.deter == 2048 and monkey.encoder.mlp_units == 256
@@ -58,7 +58,7 @@ def test_make_agent_config_applies_task_then_size():
                 512, 512, 2, 512, 32, 32, 32)
     xl = make_agent_config("scaffolder", "xlarge")
     assert xl.embed_head.layers == 5 and xl.embed_head.units == 1024 and not xl.embed_head.norm
-    assert make_agent_config("scaffolder", "debug", task="car_flag", horizon=10).horizon == 10
+    assert agent_config("scaffolder", "debug", task="car_flag", horizon=10).horizon == 10
     assert set(SIZES) == {"debug", "xsmall", "small", "medium", "large", "xlarge"}
 
 
@@ -109,9 +109,9 @@ def test_unknown_names_are_clear_errors():
     with pytest.raises(ValueError, match="unknown model size 'huge'.*xsmall"):
         make_agent_config("scaffolder", "huge")
     with pytest.raises(ValueError, match="unknown task 'pong'.*blind_pick"):
-        make_agent_config("scaffolder", task="pong")
+        agent_config("scaffolder", task="pong")
     with pytest.raises(ValueError, match="unknown task setting.*horizn"):
-        make_agent_config("scaffolder", task="car_flag", horizn=3)
+        agent_config("scaffolder", task="car_flag", horizn=3)
     with pytest.raises(ValueError, match="needs a size"):
         make_agent_config("scaffolder")
     with pytest.raises(ValueError, match="no field 'detr'.*deter"):

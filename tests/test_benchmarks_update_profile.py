@@ -65,7 +65,7 @@ def test_a_large_matmul_scope_takes_the_time_of_a_traced_program():
 
 
 def test_an_override_outside_the_agent_config_is_refused():
-    from experiments.run import UsageError
+    from experiments.settings import UsageError
 
     with pytest.raises(UsageError, match="unknown field 'nope'.*valid fields: .*rssm"):
         update_profile.main(["--env=blind_nav", "--size=debug", "--out=/tmp/unused",

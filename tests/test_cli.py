@@ -10,6 +10,8 @@ import pytest
 import yaml
 
 from experiments import run as cli
+from experiments import experiment as experiment_lib
+from experiments.settings import UsageError
 from scaffolder_jax.runtime.logger import read_jsonl
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
@@ -85,13 +87,13 @@ def test_bad_env_exits_2_listing_the_envs():
 ])
 def test_bad_input_exits_2_naming_the_valid_choices(argv, expected, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        cli.parse_args(["--env=blind_nav", *argv])
+        experiment_lib.parse_args(["--env=blind_nav", *argv])
     assert exit_info.value.code == 2
     assert expected in capsys.readouterr().err
 
 
 def test_overrides_are_parsed_by_field_type():
-    experiment = cli.parse_args([
+    experiment = experiment_lib.parse_args([
         "--env=blind_nav", "--configs=debug", "--steps=2e4", "--seeds=3,5",
         "--agent.actor_opt.lr=3e-3", "--run.video=false", "--task.grid_size=5",
         "--agent.method.critic_inputs=deter,stoch", "--agent.method.guided_keep_until=none"])
@@ -102,7 +104,7 @@ def test_overrides_are_parsed_by_field_type():
     assert experiment.agent.size == "debug" and experiment.run.num_envs == 2
     # Task defaults without blocks: blind_nav is xsmall, ratio 512, 250k steps
     # (docs/algorithm.md §11).
-    default = cli.parse_args(["--env=blind_nav"])
+    default = experiment_lib.parse_args(["--env=blind_nav"])
     assert (default.size, default.run.train_ratio, default.run.steps) == ("xsmall", 512, 250_000)
     assert default.run.eval_every == 10_000 and default.run.num_envs == 4
     assert default.logdir == "logs/blind_nav/scaffolder-xsmall"
@@ -111,19 +113,19 @@ def test_overrides_are_parsed_by_field_type():
 def test_resume_refuses_a_budget_change_that_would_resize_the_replay(tmp_path):
     # debug: replay_size 2000. A budget of 110 holds 110 steps; 5000 would hold 2000.
     base = ["--env=blind_nav", "--configs=debug", f"--logdir={tmp_path}"]
-    original = cli.parse_args(base + ["--steps=110"])
+    original = experiment_lib.parse_args(base + ["--steps=110"])
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(cli.to_plain(original)))
     # no finished checkpoint yet (a kill before the first save): a fresh run, any config goes
-    cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=5000"]))
+    cli.check_resume_config(tmp_path, experiment_lib.parse_args(base + ["--steps=5000"]))
     (tmp_path / "checkpoints" / "110").mkdir()
-    with pytest.raises(cli.UsageError, match="resize the replay"):
-        cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=5000"]))
-    cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=110"]))  # same: fine
+    with pytest.raises(UsageError, match="resize the replay"):
+        cli.check_resume_config(tmp_path, experiment_lib.parse_args(base + ["--steps=5000"]))
+    cli.check_resume_config(tmp_path, experiment_lib.parse_args(base + ["--steps=110"]))  # same: fine
     # Both budgets above the replay size: the replay keeps its shape, so extending is allowed.
     (tmp_path / "config.yaml").write_text(
-        yaml.safe_dump(cli.to_plain(cli.parse_args(base + ["--steps=3000"]))))
-    cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=9000"]))
+        yaml.safe_dump(cli.to_plain(experiment_lib.parse_args(base + ["--steps=3000"]))))
+    cli.check_resume_config(tmp_path, experiment_lib.parse_args(base + ["--steps=9000"]))
 
 
 def test_compile_cache_directory_choice(tmp_path):
@@ -139,7 +141,7 @@ def test_compile_cache_directory_choice(tmp_path):
 
 
 def test_mjx_tasks_collect_wide_and_paper_envs_restores_the_papers_count():
-    from experiments.run import parse_args
+    from experiments.experiment import parse_args
 
     default = parse_args(["--env=blind_cube"])
     paper = parse_args(["--env=blind_cube", "--configs=paper_envs"])
@@ -225,20 +227,20 @@ def _tree_bytes(folder: pathlib.Path) -> dict:
 
 def test_logs_without_a_checkpoint_are_never_overwritten_by_another_run(tmp_path):
     base = ["--env=blind_nav", "--configs=debug", f"--logdir={tmp_path}"]
-    original = cli.parse_args(base + ["--seeds=4"])
+    original = experiment_lib.parse_args(base + ["--seeds=4"])
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(cli.to_plain(original)))
     (tmp_path / "scores.jsonl").write_text('{"step": 0, "seed": 0, "score": 1.0}\n')
     before = _tree_bytes(tmp_path)
     # another config (1 seed instead of 4): refused, naming what differs and what to do
-    with pytest.raises(cli.UsageError, match=r"no checkpoint to resume.*run.seeds.*another "
+    with pytest.raises(UsageError, match=r"no checkpoint to resume.*run.seeds.*another "
                                              r"--logdir, or delete the folder"):
-        cli.check_resume_config(tmp_path, cli.parse_args(base + ["--seeds=1"]))
+        cli.check_resume_config(tmp_path, experiment_lib.parse_args(base + ["--seeds=1"]))
     # the same run, stopped before its first checkpoint, starts over (it writes the same logs)
-    cli.check_resume_config(tmp_path, cli.parse_args(base + ["--seeds=4"]))
+    cli.check_resume_config(tmp_path, experiment_lib.parse_args(base + ["--seeds=4"]))
     # logs with no config.yaml to say whose they are: refused as well
     (tmp_path / "config.yaml").unlink()
-    with pytest.raises(cli.UsageError, match="no config.yaml says which run wrote them"):
-        cli.check_resume_config(tmp_path, cli.parse_args(base + ["--seeds=4"]))
+    with pytest.raises(UsageError, match="no config.yaml says which run wrote them"):
+        cli.check_resume_config(tmp_path, experiment_lib.parse_args(base + ["--seeds=4"]))
     del before["config.yaml"]
     assert _tree_bytes(tmp_path) == before
 
@@ -246,8 +248,8 @@ def test_logs_without_a_checkpoint_are_never_overwritten_by_another_run(tmp_path
 def test_checkpoints_without_their_config_are_refused(tmp_path):
     base = ["--env=blind_nav", "--configs=debug", f"--logdir={tmp_path}"]
     (tmp_path / "checkpoints" / "110").mkdir(parents=True)
-    with pytest.raises(cli.UsageError, match="holds checkpoints but no config.yaml"):
-        cli.check_resume_config(tmp_path, cli.parse_args(base + ["--steps=110"]))
+    with pytest.raises(UsageError, match="holds checkpoints but no config.yaml"):
+        cli.check_resume_config(tmp_path, experiment_lib.parse_args(base + ["--steps=110"]))
 
 
 def test_the_run_command_exits_2_and_leaves_such_a_logdir_as_it_was(tmp_path, capsys):

@@ -65,3 +65,16 @@ def test_the_private_name_check_sees_both_forms():
               "chunk._iteration\nchunk.__doc__\nlocal._allowed\n")
     hits = private_reaches(sample, "sample.py")
     assert [h.split(" ")[1] for h in hits] == ["_hidden", "chunk._iteration"]
+
+
+def test_the_benchmarks_build_experiments_without_the_run_command():
+    """The benchmarks start from ``experiments.experiment``, never from the CLI module."""
+    found = []
+    for path in python_files("benchmarks"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [f"{node.module}.{a.name}" for a in node.names]
+                     if isinstance(node, ast.ImportFrom) and node.module else [])
+            found += [f"{path.name}:{node.lineno}" for n in names
+                      if n == "experiments.run" or n.startswith("experiments.run.")]
+    assert not found, f"benchmarks importing experiments.run: {found}"

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import run as run_cli
+from experiments import experiment as experiment_lib
 from scaffolder_jax.dreamer.behavior import TARGET_STATE, named_state, state_input
 from scaffolder_jax.runtime import host_loop
 
@@ -46,11 +46,11 @@ PROBE_FLAGS = ("--agent.model_opt.lr=1e-3", "--agent.actor_opt.lr=1e-3",
 def train(logdir, env: str, method: str, steps: int, *overrides: str):
     """Train one seed as the run command would; returns (setup, final run state, the last
     evaluation's scores by policy)."""
-    experiment = run_cli.parse_args([
+    experiment = experiment_lib.parse_args([
         f"--env={env}", f"--method={method}", "--configs=debug", f"--steps={steps}",
         f"--eval_every={steps}", f"--run.eval_episodes={EVAL_EPISODES}", "--run.video=false",
         "--run.chunk_steps=1024", f"--logdir={logdir}", *overrides])
-    setup = run_cli.build(experiment)
+    setup = experiment_lib.build(experiment)
     state = host_loop.train(setup, logdir)
     records = [json.loads(line) for line in (logdir / "scores.jsonl").read_text().splitlines()]
     last = max(record["step"] for record in records)

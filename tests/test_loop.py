@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import run as cli
+from experiments import experiment as experiment_lib
 from scaffolder_jax.dreamer import programs as dreamer_programs
 from scaffolder_jax.runtime import evaluation
 from scaffolder_jax.runtime.checkpoint import Checkpointer
@@ -28,7 +28,7 @@ ARGS = ["--env=blind_nav", "--configs=debug", "--steps=100000", "--seeds=2",
 
 @pytest.fixture(scope="module")
 def setup():
-    return cli.build(cli.parse_args(ARGS))
+    return experiment_lib.build(experiment_lib.parse_args(ARGS))
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +163,7 @@ def test_one_seed_alone_trains_as_that_seed_among_two(straight_run):
     rounding. Bit-identity across seed counts never held: XLA orders the reductions of batched
     and unbatched matmuls differently (with vmap at one seed too, 119 of 194 leaves differed
     in their last bits after 4 chunks)."""
-    alone = cli.build(cli.parse_args([arg for arg in ARGS if not arg.startswith("--seeds")] +
+    alone = experiment_lib.build(experiment_lib.parse_args([arg for arg in ARGS if not arg.startswith("--seeds")] +
                                      ["--seeds=1"]))
     state = make_prefill(alone)(init_run_state(alone))
     chunk = make_train_chunk(alone)

@@ -11,6 +11,7 @@ import yaml
 
 import envs_mjx
 from experiments import run as cli
+from experiments import experiment as experiment_lib
 from scaffolder_jax.ppo import agent as ppo_agent
 from scaffolder_jax.ppo import config as ppo_config
 from scaffolder_jax.ppo import programs as ppo_programs
@@ -240,9 +241,9 @@ def test_a_resume_in_stage_2_restores_the_stage(rma_run):
     logdir, _, _, second = rma_run
     assert second == 0
     checkpointer = Checkpointer(logdir / "checkpoints")
-    experiment = cli.parse_args(["--env=car_flag", "--method=rma_plus", "--configs=debug",
+    experiment = experiment_lib.parse_args(["--env=car_flag", "--method=rma_plus", "--configs=debug",
                                  f"--steps={2 * CLI_STEPS}", f"--logdir={logdir}"])
-    setup = cli.build(experiment)
+    setup = experiment_lib.build(experiment)
     step, state = checkpointer.restore_latest(abstract_run_state(setup), print)
     checkpointer.close()
     assert step == 2 * CLI_STEPS and int(state.agent.stage[0]) == 1

@@ -31,6 +31,7 @@ import numpy as np
 import pytest
 
 from experiments import run as cli
+from experiments import experiment as experiment_lib
 from scaffolder_jax.runtime import distributed
 from scaffolder_jax.runtime.logger import read_jsonl
 from scaffolder_jax.runtime.seeds import state_sharding
@@ -194,14 +195,14 @@ def test_env_sharded_train_logs_the_reference_records_and_restores_on_another_la
 def test_one_device_needs_no_mesh_and_refuses_more(capsys):
     assert distributed.make_mesh(0, 1, num_seeds=3, num_envs=2) is None
     assert distributed.make_mesh(1, 1, num_seeds=3, num_envs=2) is None
-    assert cli.parse_args(["--env=blind_nav"]).run.devices == 0   # default: all visible
-    assert cli.parse_args(["--env=blind_nav", "--devices=2"]).run.devices == 2
+    assert experiment_lib.parse_args(["--env=blind_nav"]).run.devices == 0   # default: all visible
+    assert experiment_lib.parse_args(["--env=blind_nav", "--devices=2"]).run.devices == 2
     assert cli.main(["--env=blind_nav", "--configs=debug", "--devices=2",
                      "--logdir=/nonexistent/never_written"]) == 2
     assert "--devices=2 but only 1 device(s) are visible (cpu)" in capsys.readouterr().err
     with pytest.raises(distributed.DeviceLayoutError, match="env_devices=2 must be >= 1 and"):
         distributed.make_mesh(1, 2, num_seeds=1, num_envs=4)
-    setup = cli.build(cli.parse_args(["--env=blind_nav", "--configs=debug", "--seeds=3"]))
+    setup = experiment_lib.build(experiment_lib.parse_args(["--env=blind_nav", "--configs=debug", "--seeds=3"]))
     assert setup.mesh is None and state_sharding(setup) is None
 
 

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import run as run_cli
+from experiments import experiment as experiment_lib
 from experiments import td_lambda as command
 from scaffolder_jax.dreamer import td_lambda
 from scaffolder_jax.dreamer.agent import Agent
@@ -33,7 +33,7 @@ def experiment():
 
 @pytest.fixture(scope="module")
 def setup(experiment):
-    return run_cli.build(experiment)
+    return experiment_lib.build(experiment)
 
 
 # --------------------------------------------------------------------------------------------
@@ -154,7 +154,7 @@ def test_the_probe_needs_nested_latent_imagination(setup):
         with pytest.raises(ValueError, match="td_probe needs"):
             apply_overrides(config, {"td_probe": True})
     with pytest.raises(SystemExit) as exit_info:
-        run_cli.parse_args(["--env=blind_nav", "--method=dreamerv3", "--agent.td_probe=true"])
+        experiment_lib.parse_args(["--env=blind_nav", "--method=dreamerv3", "--agent.td_probe=true"])
     assert exit_info.value.code == 2
     with pytest.raises(SystemExit):
         command.parse_args(["--env=blind_nav", "--method=dreamerv3"])

@@ -17,7 +17,7 @@ import pytest
 
 from benchmarks import common, rssm_step
 from envs_mjx.core import ActionSpec, ObsSpec, vector
-from experiments import run as cli
+from experiments import experiment as experiment_lib
 from scaffolder_jax.dreamer import behavior
 from scaffolder_jax.dreamer import config as config_lib
 from scaffolder_jax.dreamer import rssm as rssm_lib
@@ -229,22 +229,22 @@ def test_unroll_defaults_and_good_values():
 
 def test_dotted_overrides_parse_unroll_as_int(capsys):
     base = ["--env=car_flag", "--size=debug", "--method=dreamerv3"]
-    experiment = cli.parse_args(base + ["--agent.rssm.unroll=4", "--agent.imag_unroll=3"])
+    experiment = experiment_lib.parse_args(base + ["--agent.rssm.unroll=4", "--agent.imag_unroll=3"])
     assert experiment.agent.rssm.unroll == 4 and experiment.agent.imag_unroll == 3
     assert type(experiment.agent.rssm.unroll) is int
     with pytest.raises(SystemExit):  # not an integer: the override parser refuses it
-        cli.parse_args(base + ["--agent.imag_unroll=1.5"])
+        experiment_lib.parse_args(base + ["--agent.imag_unroll=1.5"])
     assert "not an integer" in capsys.readouterr().err
     # A negative integer parses, then the config refuses it: a usage error (exit 2) naming the
     # field.
     with pytest.raises(SystemExit) as error:
-        cli.parse_args(base + ["--agent.rssm.unroll=-1"])
+        experiment_lib.parse_args(base + ["--agent.rssm.unroll=-1"])
     assert error.value.code == 2
     assert "rssm.unroll must be an integer >= 1" in capsys.readouterr().err
 
 
 def test_the_default_unroll_is_the_backends_choice():
-    default = cli.parse_args(["--env=car_flag", "--size=debug", "--method=dreamerv3"]).agent
+    default = experiment_lib.parse_args(["--env=car_flag", "--size=debug", "--method=dreamerv3"]).agent
     assert default.rssm.unroll == default.imag_unroll == config_lib.AUTO_UNROLL
     assert config_lib.resolve_unroll(0, backend="gpu") == config_lib.GPU_UNROLL == 16
     assert config_lib.resolve_unroll(0, backend="cpu") == 1

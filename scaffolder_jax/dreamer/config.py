@@ -1,4 +1,4 @@
-"""Typed, frozen configuration: model sizes, method presets and per-task settings.
+"""Typed, frozen configuration of the DreamerV3 family: the agent config and method presets.
 
 Every number here is explained in docs/algorithm.md (its section numbers are in the comments).
 The config is a tree of frozen dataclasses so that dotted overrides (``rssm.deter=64``,
@@ -306,69 +306,6 @@ def validate_method(method: MethodConfig) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Per-task settings (docs/algorithm.md §11)
-# --------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class TaskSettings:
-    size: str
-    train_ratio: int
-    budget: int
-    horizon: int = 333
-    replay_size: int = 1_000_000
-    eval_every: int = 15_000
-    eval_episodes: int = 15
-    # Parallel envs per seed. The paper collects with ``paper_num_envs``; on an accelerator an
-    # MJX task then waits on env latency (every batched step is 20 sequential physics
-    # substeps, whatever the batch), so those tasks default to many envs at the same train
-    # ratio: the updates per env step are unchanged, only fewer sequential env steps run per
-    # update. ``--configs=paper_envs`` restores the paper's count.
-    num_envs: int = 4
-    paper_num_envs: int = 4
-    expl_until: int = 0
-    batch_size: int = 16
-    batch_length: int = 64
-    imag_horizon: int = 15
-    encoder_mlp_units: int = 1024   # noisy_monkey: 256 (dual_encoder.mlp_units)
-
-    @property
-    def effective_replay_size(self) -> int:
-        """The replay never holds more than the budget (docs/algorithm.md §11)."""
-        return min(self.replay_size, self.budget)
-
-
-# MJX tasks: many envs for a train ratio of 16 (one update every 64 env steps), fewer for 512
-# (one every 2), so that stepping the env is a small share of each update's time.
-WIDE_ENVS = {16: 256, 512: 64}
-
-
-def _mjx(size: str, train_ratio: int, budget: int, **settings) -> TaskSettings:
-    return TaskSettings(size, train_ratio, budget, num_envs=WIDE_ENVS[train_ratio], **settings)
-
-
-TASK_SETTINGS: dict[str, TaskSettings] = {
-    "blind_pick": _mjx("small", 512, 500_000),
-    "blind_locomotion": _mjx("small", 512, 500_000),
-    "blind_deaf_piano": _mjx("large", 512, 500_000, horizon=6),
-    "blind_pen": _mjx("large", 16, 5_000_000),
-    "blind_cube": _mjx("large", 16, 5_000_000),
-    "noisy_monkey": _mjx("large", 16, 5_000_000, paper_num_envs=1, encoder_mlp_units=256),
-    "wrist_pick_place": _mjx("small", 512, 250_000),
-    "occluded_pick_place": _mjx("small", 512, 250_000),
-    "visual_pen": _mjx("large", 16, 1_000_000, replay_size=500_000, expl_until=500_000),
-    "visual_cube": _mjx("large", 16, 1_000_000, replay_size=500_000),
-    "blind_nav": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
-    "bumps_2d": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
-    "car_flag": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
-    # Probes (envs_mjx/tasks/probes.py): debug size, a short horizon (γ = 0.9) so that the
-    # constant probe's value shows the discount, many evaluation episodes for success rates.
-    **{name: TaskSettings("debug", 32, 5_000, horizon=10, eval_every=1_000, eval_episodes=64)
-       for name in ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue")},
-}
-
-
-# --------------------------------------------------------------------------------------------
 # The agent config
 # --------------------------------------------------------------------------------------------
 
@@ -467,45 +404,27 @@ def apply_size(config: AgentConfig, size: str) -> AgentConfig:
         critic=rep(config.critic, **heads))
 
 
-def make_agent_config(method: str, size: str | None = None, task: str | None = None,
-                      **task_settings) -> AgentConfig:
-    """The AgentConfig of ``method`` at model ``size`` (None: the task's size) for ``task``.
+def make_agent_config(method: str, size: str | None = None, **fields) -> AgentConfig:
+    """The AgentConfig of ``method`` at model ``size``.
 
-    ``task_settings`` override fields of the task's :class:`TaskSettings` (e.g. ``horizon=6``).
-    Task settings apply first, the size second (docs/algorithm.md §10: the size wins).
+    ``fields`` replace AgentConfig fields first (a task's horizon, batch shape or budget;
+    ``encoder_mlp_units``: the encoder MLP's width), the size second (docs/algorithm.md §10:
+    the size wins).
     """
     if method not in METHOD_PRESETS:
         raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
-    settings = task_settings_for(task, **task_settings)
-    size = size or (settings.size if settings else None)
     if size is None:
         raise ValueError("make_agent_config needs a size when no task is given; valid sizes: "
                          f"{', '.join(SIZES)}")
     config = AgentConfig(method=METHOD_PRESETS[method])
-    if settings is not None:
+    encoder_units = fields.pop("encoder_mlp_units", None)
+    config = dataclasses.replace(config, **fields)
+    if encoder_units is not None:
         config = dataclasses.replace(
-            config, horizon=settings.horizon, imag_horizon=settings.imag_horizon,
-            batch_size=settings.batch_size, batch_length=settings.batch_length,
-            budget=settings.budget,
-            encoder=dataclasses.replace(config.encoder, mlp_units=settings.encoder_mlp_units))
+            config, encoder=dataclasses.replace(config.encoder, mlp_units=encoder_units))
     config = apply_size(config, size)
     validate_method(config.method)
     return config
-
-
-def task_settings_for(task: str | None, **overrides) -> TaskSettings | None:
-    if task is None:
-        if overrides:
-            raise ValueError(f"task settings {sorted(overrides)} given without a task")
-        return None
-    if task not in TASK_SETTINGS:
-        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_SETTINGS)}")
-    settings = TASK_SETTINGS[task]
-    fields = {f.name for f in dataclasses.fields(settings)}
-    unknown = sorted(set(overrides) - fields)
-    if unknown:
-        raise ValueError(f"unknown task setting(s) {unknown}; valid: {sorted(fields)}")
-    return dataclasses.replace(settings, **overrides)
 
 
 def apply_overrides(config, overrides: dict[str, Any]):

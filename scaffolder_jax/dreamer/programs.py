@@ -38,7 +38,7 @@ and prints progress between chunks; no host sync happens inside a chunk.
 Timing chunks without the CLI (benchmarks)::
 
     setup = make_setup(task, agent, run_config, batch_size, batch_length)
-    # or: experiments.run.build(experiments.run.parse_args(["--env=blind_nav", ...]))
+    # or: experiments.experiment.build(experiments.experiment.parse_args(["--env=blind_nav"]))
     # with make_prefill, make_train_chunk, full_chunk from runtime.chunk and
     # init_run_state from runtime.seeds:
     state = make_prefill(setup)(init_run_state(setup))

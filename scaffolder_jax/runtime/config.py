@@ -60,7 +60,7 @@ def _setting(default, meaning: str):
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """Run-level settings (the task's values from ``config.TASK_SETTINGS`` by default)."""
+    """Run-level settings (the experiments fill them from a task's settings)."""
 
     steps: int = _setting(250_000, "budget in env steps per seed (the seeds step together), "
                                    "prefill included")
