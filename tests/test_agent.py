@@ -504,9 +504,8 @@ def _actor_grads_and_step(agent):
                                      dists.retnorm_init(), noise)
 
         grads = jax.grad(lambda p: loss(p["actor"], p)[0])(params)
-        stepped, opt = dict(params), dict(ts.opt)
-        agent._actor_step("actor", lambda a: loss(a, params), stepped, opt, {}, {})
-        return grads, stepped
+        step, _, _ = agent._actor_step("actor", lambda a: loss(a, params), params, dict(ts.opt))
+        return grads, {**params, **step.params}
 
     grads, stepped = compile_cpu(grads_and_step, params)(params)
     return grads, changed(params, stepped, params)

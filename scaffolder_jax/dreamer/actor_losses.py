@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from scaffolder_jax.dreamer.behavior import (FULL_STATE, TARGET_STATE, actor_loss, bc_loss,
                                              named_state, state_input)
+from scaffolder_jax.dreamer.config import SCAFFOLDED
 from scaffolder_jax.dreamer.imagine import imagine, imagine_nested
 from scaffolder_jax.dreamer.update import phase
 
@@ -17,7 +18,7 @@ def explore_actor_loss(agent, actor_params, params, starts, terminal, retnorm, n
     with phase("imagine"):
         traj, dist, rewards = imagine(agent.full_wm, params["full_wm"], agent.full_actor,
                                       actor_params, starts["full_post"], terminal,
-                                      cfg.imag_horizon, noise, "full_", cfg.discount)
+                                      cfg.imag_horizon, noise, SCAFFOLDED, cfg.discount)
     with phase("actor_loss"):
         values = agent.full_critic.mean(params["full_critic"], traj)
         loss, (returns, retnorm, mets) = actor_loss(agent.full_actor, cfg, traj, dist,
@@ -44,7 +45,7 @@ def target_actor_loss(agent, actor_params, params, starts, terminal, retnorm, no
         loss, (returns, retnorm, mets) = actor_loss(agent.actor, cfg, traj, dist, rewards,
                                                     values, retnorm)
     if method.bc_weight:
-        teacher_input = state_input(named_state(starts["full_post"], "full_"), FULL_STATE)
+        teacher_input = state_input(named_state(starts["full_post"], SCAFFOLDED), FULL_STATE)
         teacher = agent.full_actor.mode(agent.full_actor.dist(params["full_actor"],
                                                             teacher_input))
         bc = bc_loss(agent.actor, actor_params,

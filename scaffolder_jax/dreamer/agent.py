@@ -46,14 +46,16 @@ from scaffolder_jax.dreamer.behavior import (FULL_STATE, TARGET_STATE, Actor, Cr
                                              critic_loss, input_size, named_state, slow_update,
                                              state_input)
 from scaffolder_jax.dreamer.actor_losses import explore_actor_loss, target_actor_loss
-from scaffolder_jax.dreamer.config import AgentConfig, validate_method, validate_td_probe
-from scaffolder_jax.dreamer.imagine import (imagine_nested_and_full, imagine_noise_shapes,
+from scaffolder_jax.dreamer.config import (SCAFFOLDED, AgentConfig, validate_method,
+                                           validate_td_probe)
+from scaffolder_jax.dreamer.imagine import (Bound, imagine_nested_and_full, imagine_noise_shapes,
                                             nested_noise_shapes)
 from scaffolder_jax.dreamer.td_lambda import probe_trajectory
 from scaffolder_jax.dreamer.update import (CRITIC_OF, CRITICS, PROBE_INIT_TAG, TrainState,
                                            all_finite, flatten_shapes, flatten_starts,
-                                           make_optimizer, nest_noise, phase, prefixed,
-                                           record_actor, weighted_total)
+                                           StepOutput, actor_metrics, make_optimizer,
+                                           merge_step, nest_noise, phase, prefixed,
+                                           weighted_total)
 from scaffolder_jax.dreamer.world_model import WorldModel, compute_dtype, select_keys
 
 f32 = jnp.float32
@@ -220,7 +222,8 @@ class Agent:
                                               carry["full_state"], carry["action"], full_embed,
                                               is_first, noise["full_post"])
             full_dist = self.full_actor.dist(
-                params["full_actor"], state_input(named_state(full_state, "full_"), FULL_STATE))
+                params["full_actor"],
+                state_input(named_state(full_state, SCAFFOLDED), FULL_STATE))
             full_action = self.full_actor.sample(full_dist, noise["full_action"])
             use_full = self._use_explore(policy, batch)
             action = jnp.where(use_full[:, None], full_action, action)
@@ -238,7 +241,7 @@ class Agent:
         For analyses and tests: how well the critics know the value of real states."""
         parts = named_state(carry["state"])
         if "full_state" in carry:
-            parts.update(named_state(carry["full_state"], "full_"))
+            parts.update(named_state(carry["full_state"], SCAFFOLDED))
         values = {}
         for name in CRITICS:
             critic = getattr(self, name)
@@ -335,31 +338,39 @@ class Agent:
         terminal = data["is_terminal"].reshape(-1)
 
         # 3-5. Actors (each trajectory generated once, with the pre-update actor), then critics.
+        parts = {"params": params, "opt": opt, "grad_norms": grads_norms, "metrics": metrics,
+                 "slow": dict(ts.slow)}
         retnorm = dict(ts.retnorm)
-        trajs = {}
         if self.fuses_actor_steps:
-            trajs, new_retnorm = self._actor_pair_step(params, starts, terminal, ts.retnorm,
-                                                       noise, opt, metrics, grads_norms)
+            step, trajs, new_retnorm = self._actor_pair_step(params, starts, terminal,
+                                                             ts.retnorm, noise, opt)
+            parts = merge_step(parts, step)
             retnorm.update(new_retnorm)
         else:
+            trajs = {}
             if self.has_explore_policy:
                 loss_fn = lambda p: explore_actor_loss(self,   # noqa: E731
                     p, params, starts, terminal, ts.retnorm["full_actor"], noise["full_imag"])
-                trajs["full_critic"], retnorm["full_actor"] = self._actor_step(
-                    "full_actor", loss_fn, params, opt, metrics, grads_norms)
-            loss_fn = lambda p: target_actor_loss(self, p, params, starts, terminal,  # noqa: E731
-                                                 ts.retnorm["actor"], noise["imag"])
-            trajs["critic"], retnorm["actor"] = self._actor_step("actor", loss_fn, params, opt,
-                                                                 metrics, grads_norms)
+                step, trajs["full_critic"], retnorm["full_actor"] = self._actor_step(
+                    "full_actor", loss_fn, parts["params"], parts["opt"])
+                parts = merge_step(parts, step)
+            # π⁻'s loss reads π⁺ after its step (the BC teacher of dreamerv3_bc).
+            after_explore = parts["params"]
+            loss_fn = lambda p: target_actor_loss(  # noqa: E731
+                self, p, after_explore, starts, terminal, ts.retnorm["actor"], noise["imag"])
+            step, trajs["critic"], retnorm["actor"] = self._actor_step(
+                "actor", loss_fn, parts["params"], parts["opt"])
+            parts = merge_step(parts, step)
         if self.probe_critic is not None:
             # π⁻ as it generated the other critics' trajectories: before its update.
-            trajs["probe_critic"] = probe_trajectory(self, params, ts.params["actor"], starts,
-                                                           terminal, key, metrics)
-        slow = dict(ts.slow)
+            trajs["probe_critic"], probe_metrics = probe_trajectory(
+                self, parts["params"], ts.params["actor"], starts, terminal, key)
+            parts = {**parts, "metrics": {**parts["metrics"], **probe_metrics}}
         for name, (traj, returns) in trajs.items():
-            self._critic_step(name, traj, returns, params, slow, opt, metrics, grads_norms,
-                              ts.updates)
-        return self._commit(ts, params, slow, opt, retnorm, metrics, grads_norms)
+            parts = merge_step(parts, self._critic_step(
+                name, traj, returns, parts["params"], parts["slow"], parts["opt"], ts.updates))
+        return self._commit(ts, parts["params"], parts["slow"], parts["opt"], retnorm,
+                            parts["metrics"], parts["grad_norms"])
 
     # ---- update pieces -----------------------------------------------------------------------
 
@@ -385,34 +396,33 @@ class Agent:
             updates, opt_state = self._optimizer(name).update(flat_grads, opt_state, flat)
             return unravel(flat + updates), opt_state, optax.tree.norm(flat_grads)
 
-    def _actor_step(self, name: str, loss_fn, params, opt, metrics, grads_norms):
-        """One actor optimiser step (mutates params/opt/metrics); returns ((traj, returns),
-        new retnorm stats)."""
+    def _actor_step(self, name: str, loss_fn, params, opt):
+        """One actor optimiser step → (its ``StepOutput``, (traj, returns), new retnorm
+        stats)."""
         with phase(name):
             (loss, (traj, returns, retnorm, mets)), grads = jax.value_and_grad(
                 loss_fn, has_aux=True)(params[name])
-            params[name], opt[name], grads_norms[name] = self._apply(name, params[name], grads,
-                                                                     opt[name])
-        record_actor(name, loss, mets, metrics)
-        return (jax.tree.map(sg, traj), returns), retnorm
+            new, opt_state, norm = self._apply(name, params[name], grads, opt[name])
+        step = StepOutput(params={name: new}, opt={name: opt_state}, grad_norms={name: norm},
+                          metrics=actor_metrics(name, loss, mets))
+        return step, (jax.tree.map(sg, traj), returns), retnorm
 
-    def _actor_pair_step(self, params, starts, terminal, retnorms, noise, opt, metrics,
-                         grads_norms):
-        """π⁺'s and π⁻'s optimiser steps from one rollout scan (``fuses_actor_steps``;
-        mutates params/opt/metrics). The loss differentiated is their sum: neither rollout
-        reads the other actor's params, so its gradient w.r.t. each actor is that actor's own
-        loss gradient, as in two separate steps. Returns ({critic name: (traj, returns)},
-        {actor name: new retnorm stats})."""
+    def _actor_pair_step(self, params, starts, terminal, retnorms, noise, opt):
+        """π⁺'s and π⁻'s optimiser steps from one rollout scan (``fuses_actor_steps``). The
+        loss differentiated is their sum: neither rollout reads the other actor's params, so
+        its gradient w.r.t. each actor is that actor's own loss gradient, as in two separate
+        steps. Returns (their ``StepOutput``, {critic name: (traj, returns)}, {actor name: new
+        retnorm stats})."""
         names = ("full_actor", "actor")
         cfg = self.config
 
         def loss_fn(actor_params):
             with phase("imagine"):
                 nested, full = imagine_nested_and_full(
-                    self.wm, params["wm"], self.full_wm, params["full_wm"], self.actor,
-                    actor_params["actor"], self.full_actor, actor_params["full_actor"],
-                    starts["post"], starts["full_post"], terminal, cfg.imag_horizon,
-                    noise["imag"], noise["full_imag"], cfg.discount)
+                    Bound(self.wm, params["wm"]), Bound(self.full_wm, params["full_wm"]),
+                    Bound(self.actor, actor_params["actor"]),
+                    Bound(self.full_actor, actor_params["full_actor"]), starts, terminal,
+                    cfg.imag_horizon, (noise["imag"], noise["full_imag"]), cfg.discount)
             outs = {}
             with phase("actor_loss"):
                 for name, (traj, dist, rewards) in zip(names, (full, nested)):
@@ -426,30 +436,32 @@ class Agent:
         with phase("actors"):
             (_, outs), grads = jax.value_and_grad(loss_fn, has_aux=True)(
                 {name: params[name] for name in names})
-            for name in names:
-                params[name], opt[name], grads_norms[name] = self._apply(
-                    name, params[name], grads[name], opt[name])
-        trajs, new_retnorms = {}, {}
+            applied = {name: self._apply(name, params[name], grads[name], opt[name])
+                       for name in names}
+        trajs, new_retnorms, metrics = {}, {}, {}
         for name in names:
             loss, traj, returns, retnorm, mets = outs[name]
-            record_actor(name, loss, mets, metrics)
+            metrics.update(actor_metrics(name, loss, mets))
             trajs[CRITIC_OF[name]] = (jax.tree.map(sg, traj), returns)
             new_retnorms[name] = retnorm
-        return trajs, new_retnorms
+        step = StepOutput(params={n: applied[n][0] for n in names},
+                          opt={n: applied[n][1] for n in names},
+                          grad_norms={n: applied[n][2] for n in names}, metrics=metrics)
+        return step, trajs, new_retnorms
 
-    def _critic_step(self, name, traj, returns, params, slow, opt, metrics, grads_norms,
-                     updates):
+    def _critic_step(self, name, traj, returns, params, slow, opt, updates) -> StepOutput:
+        """One critic optimiser step on ``(traj, returns)``, then its slow copy's update."""
         critic = getattr(self, name)
         with phase(name):
             (loss, mets), grads = jax.value_and_grad(critic_loss, argnums=2, has_aux=True)(
                 critic, self.config, params[name], slow[name], traj, returns)
-            params[name], opt[name], grads_norms[name] = self._apply(name, params[name],
-                                                                     grads, opt[name])
+            new, opt_state, norm = self._apply(name, params[name], grads, opt[name])
             c = self.config.critic
-            slow[name] = slow_update(slow[name], params[name], updates, c.slow_fraction,
-                                     c.slow_update_every)
-        metrics[f"loss/{name}"] = loss
-        metrics.update(prefixed(mets, f"{name}/"))
+            new_slow = slow_update(slow[name], new, updates, c.slow_fraction,
+                                   c.slow_update_every)
+        return StepOutput(params={name: new}, opt={name: opt_state}, grad_norms={name: norm},
+                          metrics={f"loss/{name}": loss, **prefixed(mets, f"{name}/")},
+                          slow={name: new_slow})
 
     def _commit(self, ts: TrainState, params, slow, opt, retnorm, metrics, grads_norms):
         """Apply the update only if every loss and gradient is finite."""
@@ -460,8 +472,8 @@ class Agent:
             # each fusion that selects a parameter leaf, about a third of the update's
             # instructions (benchmarks/results/LEARNED.md).
             finite = jax.lax.optimization_barrier(all_finite((losses, grads_norms)))
-            metrics.update({f"grad_norm/{k}": v for k, v in grads_norms.items()})
-            metrics["nonfinite"] = 1.0 - finite.astype(f32)
+            metrics = {**metrics, **{f"grad_norm/{k}": v for k, v in grads_norms.items()},
+                       "nonfinite": 1.0 - finite.astype(f32)}
             candidate = (params, slow, opt, retnorm)
             old = (ts.params, ts.slow, ts.opt, ts.retnorm)
             flat_new, unravel = ravel_pytree(candidate)

@@ -210,6 +210,10 @@ class RetNormConfig:
 # Method switches (docs/algorithm.md §6.1)
 # --------------------------------------------------------------------------------------------
 
+# The scaffolded side (o⁺, s⁺; "full" in the paper's code) is named by this prefix everywhere:
+# state parts, networks (full_wm, full_actor, full_critic), metrics and checkpoints, so stored
+# runs and their config.yaml stay readable.
+SCAFFOLDED = "full_"
 STATE_INPUTS = ("deter", "stoch", "full_deter", "full_stoch")
 
 
@@ -274,7 +278,7 @@ def validate_method(method: MethodConfig) -> None:
     unknown = [name for name in method.critic_inputs if name not in STATE_INPUTS]
     if unknown or not method.critic_inputs:
         fail(f"critic_inputs {method.critic_inputs} must be a non-empty subset of {STATE_INPUTS}")
-    uses_full_state = any(name.startswith("full_") for name in method.critic_inputs)
+    uses_full_state = any(name.startswith(SCAFFOLDED) for name in method.critic_inputs)
     if method.arch == "single":
         if method.pred_embed or method.train_policy_in_full_wm or uses_full_state:
             fail("a single-WM method has no scaffolded WM: pred_embed, train_policy_in_full_wm "

@@ -12,6 +12,9 @@ model's config (config.AgentConfig.imag_unroll; rssm.py says why unrolling helps
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
@@ -19,6 +22,7 @@ from scaffolder_jax import dists
 from scaffolder_jax.dreamer import config as config_lib
 from scaffolder_jax.dreamer import rssm as rssm_lib
 from scaffolder_jax.dreamer.behavior import Actor, named_state, trajectory_weights
+from scaffolder_jax.dreamer.config import SCAFFOLDED
 from scaffolder_jax.dreamer.world_model import WorldModel
 
 f32 = jnp.float32
@@ -52,7 +56,7 @@ def _nested_trajectory(full_wm: WorldModel, full_params, states: dict, full_stat
     """(traj, rewards) of an NLI rollout: the scaffolded chain's trajectory (R⁺ and C⁺ read
     s⁺) with the target chain's parts added."""
     traj, rewards = _plain_trajectory(full_wm, full_params, full_states, actions,
-                                      start_terminal, "full_", discount)
+                                      start_terminal, SCAFFOLDED, discount)
     return {**traj, **named_state(states)}, rewards
 
 
@@ -65,7 +69,7 @@ def imagine(wm: WorldModel, wm_params, actor: Actor, actor_params, start: dict, 
             horizon: int, noise: dict, prefix: str, discount: float):
     """Standard imagination in ``wm`` from its posterior ``start`` (N, ...).
 
-    ``prefix`` names the state parts: "" for s⁻ (target WM), "full_" for s⁺ (scaffolded WM).
+    ``prefix`` names the state parts: "" for s⁻ (target WM), ``SCAFFOLDED`` for s⁺ (scaffolded WM).
     The actor must read exactly these parts. ``noise``: :func:`imagine_noise_shapes`.
     """
     act = actor.policy(actor_params)
@@ -137,21 +141,35 @@ def imagine_nested(target_wm: WorldModel, target_params, full_wm: WorldModel, fu
     return traj, actor_dist, rewards
 
 
-def imagine_nested_and_full(target_wm: WorldModel, target_params, full_wm: WorldModel,
-                            full_params, actor: Actor, actor_params, full_actor: Actor,
-                            full_actor_params, start: dict, full_start: dict, start_terminal,
-                            horizon: int, nested_noise: dict, full_noise: dict,
+@dataclasses.dataclass(frozen=True)
+class Bound:
+    """A network with the parameters it runs with (a world model or an actor)."""
+
+    module: Any
+    params: Any
+
+
+def imagine_nested_and_full(target: Bound, scaffolded: Bound, actor: Bound, full_actor: Bound,
+                            starts: dict, start_terminal, horizon: int, noises: tuple,
                             discount: float):
     """:func:`imagine_nested` for π⁻ and :func:`imagine` in the scaffolded WM for π⁺ (prefix
-    "full_"), as one scan. Both roll the scaffolded prior forward from the same starts s⁺, so
+    ``SCAFFOLDED``), as one scan. Both roll the scaffolded prior forward from the same starts s⁺, so
     each step's prior runs once, on the two batches stacked (2N rows): one loop of H steps
     instead of two, and each of its matmuls twice as tall. The results are the two functions'
     (same noise, same values up to float rounding): ((traj, actor_dist, rewards) of NLI, the
-    same of π⁺). ``nested_noise``: :func:`nested_noise_shapes`; ``full_noise``:
-    :func:`imagine_noise_shapes`."""
+    same of π⁺). ``target``/``scaffolded``: the world models, ``actor``/``full_actor``: π⁻ and
+    π⁺; ``starts``: the posteriors ``post`` (s⁻) and ``full_post`` (s⁺); ``noises``: (π⁻'s,
+    :func:`nested_noise_shapes`; π⁺'s, :func:`imagine_noise_shapes`)."""
+    target_wm, target_params = target.module, target.params
+    full_wm, full_params = scaffolded.module, scaffolded.params
+    start, full_start = starts["post"], starts["full_post"]
+    nested_noise, full_noise = noises
+    actor, actor_params, full_actor, full_actor_params = (actor.module, actor.params,
+                                                          full_actor.module, full_actor.params)
     act, full_act = actor.policy(actor_params), full_actor.policy(full_actor_params)
     action0, dist0 = act(named_state(start), nested_noise["action"][0])
-    full_action0, full_dist0 = full_act(named_state(full_start, "full_"), full_noise["action"][0])
+    full_action0, full_dist0 = full_act(named_state(full_start, SCAFFOLDED),
+                                        full_noise["action"][0])
     target_cell = target_wm.cell(target_params)
     f_rssm, f_rssm_params = full_wm.cell(full_params)
     rows = start_terminal.shape[0]
@@ -169,7 +187,7 @@ def imagine_nested_and_full(target_wm: WorldModel, target_params, full_wm: World
         state, action, dist = _target_follows(target_cell, full_wm, full_params, act, state,
                                               nested_full, action, post_noise, action_noise,
                                               None)
-        full_action, full_dist = full_act(named_state(own_full, "full_"), full_action_noise)
+        full_action, full_dist = full_act(named_state(own_full, SCAFFOLDED), full_action_noise)
         return ((state, nested_full, own_full, action, full_action),
                 (state, nested_full, action, dist, own_full, full_action, full_dist))
 
@@ -183,5 +201,5 @@ def imagine_nested_and_full(target_wm: WorldModel, target_params, full_wm: World
     traj, rewards = _nested_trajectory(full_wm, full_params, states, nested_fulls, actions,
                                        start_terminal, discount)
     full_traj, full_rewards = _plain_trajectory(full_wm, full_params, own_fulls, full_actions,
-                                                start_terminal, "full_", discount)
+                                                start_terminal, SCAFFOLDED, discount)
     return (traj, actor_dist, rewards), (full_traj, full_dist, full_rewards)

@@ -186,10 +186,10 @@ def analysis_keys(seeds, env_step: int) -> jax.Array:
                       for seed in seeds])
 
 
-def probe_trajectory(agent, params, actor_params, starts, terminal, key, metrics):
+def probe_trajectory(agent, params, actor_params, starts, terminal, key):
     """``td_probe``: π⁻ rolled out in the target WM from the target posteriors, with R⁻,
-    C⁻ and the probe critic's own values (DreamerV3's imagination) → (traj, λ-returns).
-    Its noise comes from a key of its own (``PROBE_NOISE_TAG``)."""
+    C⁻ and the probe critic's own values (DreamerV3's imagination) → ((traj, λ-returns), its
+    metrics). Its noise comes from a key of its own (``PROBE_NOISE_TAG``)."""
     cfg, horizon = agent.config, agent.config.imag_horizon
     noise = dists.uniform_noise(jax.random.fold_in(key, PROBE_NOISE_TAG),
                                 imagine_noise_shapes(agent.wm, terminal.shape[0], horizon))
@@ -201,5 +201,4 @@ def probe_trajectory(agent, params, actor_params, starts, terminal, key, metrics
     values = agent.probe_critic.mean(params["probe_critic"], traj)
     returns = sg(lambda_returns(sg(rewards), values, traj["cont"], cfg.discount,
                                 cfg.return_lambda, unroll=horizon))
-    metrics["probe_critic/return_mean"] = returns.mean()
-    return traj, returns
+    return (traj, returns), {"probe_critic/return_mean": returns.mean()}

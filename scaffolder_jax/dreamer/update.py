@@ -3,6 +3,8 @@ the finite check, the layout of its one noise draw and the weighted loss totals.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -76,10 +78,31 @@ CRITIC_OF = {"actor": "critic", "full_actor": "full_critic"}
 CRITICS = ("critic", "full_critic", "probe_critic")  # those that exist carry slow copies
 
 
-def record_actor(name: str, loss, mets: dict, metrics: dict) -> None:
+def actor_metrics(name: str, loss, mets: dict) -> dict:
     """An actor step's loss and metrics under its name (loss terms keep theirs)."""
-    metrics[f"loss/{name}"] = loss
-    metrics.update({k if k.startswith("loss/") else f"{name}/{k}": v for k, v in mets.items()})
+    return {f"loss/{name}": loss,
+            **{k if k.startswith("loss/") else f"{name}/{k}": v for k, v in mets.items()}}
+
+
+@dataclasses.dataclass(frozen=True)
+class StepOutput:
+    """What one optimiser step of the update changed: its networks' new parameters, optimiser
+    states and slow copies, with its metrics and gradient norms. The steps return one and the
+    update merges them (``merge_step``), so no step changes what it was given."""
+
+    params: dict
+    opt: dict
+    grad_norms: dict
+    metrics: dict
+    slow: dict = dataclasses.field(default_factory=dict)
+
+
+UPDATE_PARTS = ("params", "opt", "grad_norms", "metrics", "slow")
+
+
+def merge_step(parts: dict, step: StepOutput) -> dict:
+    """The update's ``UPDATE_PARTS`` (name -> dict) after ``step``."""
+    return {name: {**parts[name], **getattr(step, name)} for name in UPDATE_PARTS}
 
 
 def flatten_shapes(shapes: dict) -> dict:
