@@ -78,3 +78,15 @@ def test_the_benchmarks_build_experiments_without_the_run_command():
             found += [f"{path.name}:{node.lineno}" for n in names
                       if n == "experiments.run" or n.startswith("experiments.run.")]
     assert not found, f"benchmarks importing experiments.run: {found}"
+
+
+def test_recorded_results_are_not_package_contents():
+    import tomllib
+
+    from setuptools import find_namespace_packages
+
+    find = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    packages = find_namespace_packages(str(ROOT), include=find["find"]["include"],
+                                       exclude=find["find"].get("exclude", ()))
+    assert "experiments" in packages and "scaffolder_jax.runtime" in packages
+    assert not [p for p in packages if ".results" in p]
