@@ -23,6 +23,7 @@ _TASKS: dict[str, tuple[str, str]] = {
     "probe_sign": ("envs_mjx.tasks.probes", "ProbeSign"),
     "probe_cue": ("envs_mjx.tasks.probes", "ProbeCue"),
     "probe_privileged_cue": ("envs_mjx.tasks.probes", "ProbePrivilegedCue"),
+    "probe_look": ("envs_mjx.tasks.probes", "ProbeLook"),
     "blind_cube": ("envs_mjx.tasks.blind_cube", "BlindCube"),
     "blind_deaf_piano": ("envs_mjx.tasks.blind_deaf_piano", "BlindDeafPiano"),
     "blind_locomotion": ("envs_mjx.tasks.blind_locomotion", "BlindLocomotion"),

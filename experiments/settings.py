@@ -78,7 +78,8 @@ TASK_SETTINGS: dict[str, TaskSettings] = {
     # Probes (envs_mjx/tasks/probes.py): debug size, a short horizon (γ = 0.9) so that the
     # constant probe's value shows the discount, many evaluation episodes for success rates.
     **{name: TaskSettings("debug", 32, 5_000, horizon=10, eval_every=1_000, eval_episodes=64)
-       for name in ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue")},
+       for name in ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue",
+                    "probe_look")},
 }
 
 

@@ -30,6 +30,8 @@ from scaffolder_jax.runtime import host_loop
 EVAL_EPISODES = 64          # behind every success rate below
 PROBE_STEPS = 3_000         # env steps (= updates at the debug train ratio) per probe run
 CUE_STEPS = 3_000
+LOOK_STEPS = 4_000
+LOOK_MIN_SUCCESS = 0.95     # looking first always: 1.0; looking half the time: 0.75
 NAV_STEPS = 20_000
 NAV_MIN_SUCCESS = 0.85
 VALUE_TOLERANCE = 0.10      # relative
@@ -84,12 +86,45 @@ def first_step(setup, state, cues):
     return {k: np.asarray(v) for k, v in values.items()}, np.asarray(probs)
 
 
-def assert_close(measured, expected, what: str):
-    """Within 10% of the analytic value, or of the reward's unit where the value is smaller (a
-    value near 0 has no meaningful relative error)."""
+def far_from(measured, expected, what: str) -> str | None:
+    """None within 10% of the analytic value, or of the reward's unit where the value is
+    smaller (a value near 0 has no meaningful relative error); else what is off."""
     tolerance = VALUE_TOLERANCE * max(abs(expected), 1.0)
-    assert abs(measured - expected) <= tolerance, (
-        f"{what}: {measured:.3f}, analytic {expected:.3f} (tolerance {tolerance:.3f})")
+    if abs(measured - expected) <= tolerance:
+        return None
+    return f"{what}: {measured:.3f}, analytic {expected:.3f} (tolerance {tolerance:.3f})"
+
+
+def assert_close(measured, expected, what: str):
+    problem = far_from(measured, expected, what)
+    assert problem is None, problem
+
+
+# The known answers, as checks that name what is off (empty: learnt). tests/test_broken_learners.py
+# asserts that each check fails on a learner broken the way it should catch.
+
+
+def constant_value_problems(setup, state) -> list[str]:
+    # γ = 1 − 1/horizon = 0.9 (the probes' settings); T = 5 rewards of 1: 4.0951
+    expected = setup.task.value(setup.agent.config.discount)
+    values, _ = first_step(setup, state, [0, 1])
+    found = [far_from(float(value), expected, f"v(first state), distractor bit {distractor}")
+             for distractor, value in enumerate(values["critic"])]
+    return [problem for problem in found if problem]
+
+
+def cue_problems(scores) -> list[str]:
+    # 4 actions: a uniform policy succeeds 25% of the time
+    score = scores["target"]["score"]
+    return [] if score >= 0.95 else [f"π⁻ follows the cue in {score:.3f} of the episodes"]
+
+
+def look_problems(scores) -> list[str]:
+    # a π⁻ that looks with probability q succeeds with probability (1 + q) / 2: 0.75 at q = 1/2
+    score = scores["target"]["score"]
+    return [] if score >= LOOK_MIN_SUCCESS else [
+        f"π⁻ succeeds in {score:.3f} of the episodes (it looks first in about "
+        f"{max(2 * score - 1, 0):.2f})"]
 
 
 # blind_nav keeps DreamerV3's free nats (its observations hold several nats) and the default
@@ -127,11 +162,7 @@ def cue_run(tmp_path_factory):
 @pytest.mark.xdist_group("learning-target")
 def test_critic_learns_a_discounted_constant_return(constant_run):
     setup, state, _ = constant_run
-    # γ = 1 − 1/horizon = 0.9 (the probes' settings); T = 5 rewards of 1: 4.0951
-    expected = setup.task.value(setup.agent.config.discount)
-    values, _ = first_step(setup, state, [0, 1])
-    for distractor, value in enumerate(values["critic"]):
-        assert_close(float(value), expected, f"v(first state), distractor bit {distractor}")
+    assert not constant_value_problems(setup, state)
 
 
 @pytest.mark.xdist_group("learning-target")
@@ -144,9 +175,8 @@ def test_critic_splits_values_by_a_visible_bit(sign_run):
 
 @pytest.mark.xdist_group("learning-target")
 def test_actor_follows_a_visible_cue(cue_run):
-    setup, _, scores = cue_run
-    # 4 actions: a uniform policy succeeds 25% of the time
-    assert scores["target"]["score"] >= 0.95, scores["target"]
+    _, _, scores = cue_run
+    assert not cue_problems(scores), scores["target"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -197,6 +227,19 @@ def test_target_only_critic_predicts_the_average(privileged_runs):
     average = (1.0 + setup.task.config.bonus) / 2
     for bit in (0, 1):
         assert_close(float(values["critic"][bit]), average, f"v(s⁻), bit {bit} hidden")
+
+
+# --------------------------------------------------------------------------------------------
+# Looking first: π⁻ learns through nested latent imagination
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.xdist_group("learning-look")
+def test_scaffolders_target_policy_learns_to_look_through_nli(tmp_path):
+    # Looking pays only through the view it brings at the next step, which π⁻ can value only
+    # by imagining it: the target posterior stepping on embeddings predicted from s⁺.
+    _, _, scores = train(tmp_path, "probe_look", "scaffolder", LOOK_STEPS, *PROBE_FLAGS)
+    assert not look_problems(scores), scores["target"]
 
 
 # --------------------------------------------------------------------------------------------

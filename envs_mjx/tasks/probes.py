@@ -240,3 +240,75 @@ class ProbePrivilegedCue(_Probe):
     def sighted_value(self, bit: int) -> float:
         """The first state's value given the bit, for a policy that follows it."""
         return 1.0 + self.config.bonus * bit
+
+
+@struct.dataclass
+class LookPhysics:
+    step: jax.Array    # int32 (): 0 before the first action, 1 before the second, 2 at the end
+    cue: jax.Array     # int32 (): the rewarded second action, fixed per episode
+    looked: jax.Array  # bool (): whether the first action was "look"
+
+
+class ProbeLook(_Probe):
+    """Two steps. First action: look (0) or not (1); second: pick the rewarded action, a bit
+    the privileged stream always shows and the target stream shows at the second step only
+    if the agent looked. A blind policy that looks and then follows the cue succeeds always; one
+    that looks with probability q succeeds with probability q + (1 − q) / 2.
+
+    Looking pays only through what the agent will see next, so a target policy learns it only
+    by imagining the view it would get: in Scaffolder, nested latent imagination, where the
+    target posterior steps on target embeddings predicted from the scaffolded state. With the
+    predicted embeddings cut off, the target posterior replaced by the prior, or π⁻'s gradient
+    zeroed, π⁻ has no reason to look (tests/test_learning.py, tests/test_broken_learners.py)."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        obs_scale: float = OBS_SCALE
+
+    episode_length = 2
+    LOOK = 0
+    score_name = "success rate"
+
+    def __init__(self, config: "ProbeLook.Config"):
+        self.config = config
+        self.obs_spec = ObsSpec.from_keys(phase=vector(2, "target"), view=vector(2, "target"),
+                                          cue=vector(2, "privileged"))
+        self.action_spec = ActionSpec(size=2, discrete=True)
+
+    def _observe(self, physics: LookPhysics) -> dict:
+        scale = self.config.obs_scale
+        cue = scale * jax.nn.one_hot(physics.cue, 2)
+        seen = jnp.logical_and(physics.looked, physics.step == 1)
+        return {"target": {"phase": scale * jax.nn.one_hot(physics.step, 2),
+                           "view": jnp.where(seen, cue, jnp.zeros_like(cue))},
+                "privileged": {"cue": cue}}
+
+    def reset_to(self, cue) -> EnvState:
+        physics = LookPhysics(step=jnp.zeros((), jnp.int32), cue=jnp.asarray(cue, jnp.int32),
+                              looked=jnp.zeros((), bool))
+        return initial_state(physics, self._observe(physics),
+                             info={"sim_state": self._sim_state(physics)},
+                             metrics={"success": 0.0, "looked": 0.0})
+
+    def _reset(self, key):
+        return self.reset_to(jax.random.randint(key, (), 0, 2))
+
+    @staticmethod
+    def _sim_state(physics: LookPhysics) -> jax.Array:
+        return jnp.stack([physics.step, physics.cue, physics.looked]).astype(jnp.float32)
+
+    def _step(self, state, action):
+        physics = state.physics
+        choice = jnp.argmax(action)
+        first = physics.step == 0
+        success = jnp.logical_and(~first, choice == physics.cue).astype(jnp.float32)
+        looked = jnp.where(first, choice == self.LOOK, physics.looked)
+        physics = physics.replace(step=physics.step + 1, looked=looked)
+        return next_state(state, physics, self._observe(physics), reward=success,
+                          terminated=physics.step >= self.episode_length,
+                          info={"sim_state": self._sim_state(physics)},
+                          metrics={"success": success,
+                                   "looked": jnp.where(first, looked, 0.0).astype(jnp.float32)})
+
+    def score(self, episode):
+        return episode["sum"]["success"]
