@@ -18,7 +18,7 @@ TASK_IDS = ("blind_pick blind_locomotion blind_deaf_piano blind_pen blind_cube n
             "wrist_pick_place occluded_pick_place visual_pen visual_cube blind_nav bumps_2d "
             "car_flag").split()
 SMALL_TASKS = ("blind_nav", "bumps_2d", "car_flag")
-PROBE_IDS = ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue")
+PROBE_IDS = ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue", "probe_look")
 
 
 def test_task_settings_cover_every_task_with_the_spec_values():
