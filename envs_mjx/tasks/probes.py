@@ -258,8 +258,8 @@ class ProbeLook(_Probe):
     Looking pays only through what the agent will see next, so a target policy learns it only
     by imagining the view it would get: in Scaffolder, nested latent imagination, where the
     target posterior steps on target embeddings predicted from the scaffolded state. With the
-    predicted embeddings cut off, the target posterior replaced by the prior, or π⁻'s gradient
-    zeroed, π⁻ has no reason to look (tests/test_learning.py, tests/test_broken_learners.py)."""
+    embedding predictor untrained or π⁻'s gradient zeroed, π⁻ does not learn to look
+    (tests/test_learning.py, tests/test_broken_learners.py)."""
 
     @dataclasses.dataclass(frozen=True)
     class Config:
