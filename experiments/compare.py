@@ -47,10 +47,9 @@ from typing import Protocol
 
 import numpy as np
 import scipy.stats
-import yaml
 
 from envs_mjx import registry
-from experiments import settings
+from experiments import safe_yaml, settings
 from experiments.summarize import episodes_by_step, read_jsonl, scores_by_step
 from scaffolder_jax.runtime.logger import standard_error
 
@@ -93,8 +92,8 @@ def read_run(logdir: pathlib.Path) -> Run | None:
     scores_path = logdir / "scores.jsonl"
     if not scores_path.exists():
         return None
-    config_path = logdir / "config.yaml"
-    config = (yaml.safe_load(config_path.read_text()) or {}) if config_path.exists() else {}
+    config = safe_yaml.load_mapping_or_warn(logdir / "config.yaml",
+                                            lambda line: print(line, file=sys.stderr))
     run_config = config.get("run") or {}
     records = read_jsonl(scores_path)
     scores = scores_by_step(records, POLICY)

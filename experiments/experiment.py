@@ -73,15 +73,25 @@ def count_flag(text: str) -> int:
             f"{text!r} is not an integer (e.g. 50000 or 5e4)") from None
 
 
+# Seeds train together as one batch on each device: far fewer than this fit any device, and a
+# count is checked before its range is built (--seeds=1e12 would not fit in the host's memory).
+MAX_SEEDS = 4096
+
+
 def parse_seeds(text: str) -> tuple[int, ...]:
     """``--seeds=4`` means seeds 0..3; ``--seeds=3,7`` means exactly those."""
     try:
         if "," in text:
             seeds = tuple(parse_int(s) for s in text.split(",") if s.strip())
         else:
-            seeds = tuple(range(parse_int(text)))
+            count = parse_int(text)
+            if count > MAX_SEEDS:
+                raise UsageError(f"--seeds={text}: at most {MAX_SEEDS} seeds train together")
+            seeds = tuple(range(count))
     except ValueError:
         raise UsageError(f"--seeds={text}: give a count (4) or a comma list (0,3,7)") from None
+    if len(seeds) > MAX_SEEDS:
+        raise UsageError(f"--seeds={text}: at most {MAX_SEEDS} seeds train together")
     if not seeds or len(set(seeds)) != len(seeds):
         raise UsageError(f"--seeds={text}: need at least one seed and no repeats")
     return seeds
@@ -113,6 +123,9 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
                  settings.agent_config(method, size, task=args.env))
     except ValueError as error:
         raise UsageError(str(error)) from None
+    if args.logdir is not None and not args.logdir.strip():
+        raise UsageError("--logdir is empty; name a folder, or leave the flag out for the "
+                         f"default logs/{args.env}/{method}-{size}")
     logdir = args.logdir or f"logs/{args.env}/{method}-{size}"
     tree = Experiment(env=args.env, method=method, size=size, logdir=logdir,
                       run=settings.run_config(args.env, model_free), agent=agent,
@@ -135,6 +148,9 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
             raise UsageError(f"--agent.method={tree.agent.method} contradicts --method={method}; "
                              f"give --method only")
         return tree
+    if tree.agent.method.name != method:  # config.yaml would say both
+        raise UsageError(f"--agent.method.name={tree.agent.method.name} contradicts "
+                         f"--method={method}; give --method only")
     try:
         agent_config_lib.validate_method(tree.agent.method)
         agent_config_lib.validate_td_probe(tree.agent)
@@ -181,6 +197,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--logdir", help="output folder (default logs/<env>/<method>-<size>); "
                                          "rerunning with the same one resumes")
     parser.add_argument("--configs", default="", help="comma-separated config blocks")
+    parser.add_argument("--resume_with_changes", action="store_true",
+                        help="resume even though some of these settings differ from the "
+                             "run's: the learning rates (agent.*_opt.lr, agent.lr, "
+                             "agent.adapt_lr), agent.precision and agent.loss_scales.* (each "
+                             "change is recorded in <logdir>/resume_changes.jsonl)")
     parser.add_argument("--compile_cache", default=None, metavar="DIR",
                         help="persistent XLA compilation cache, so a resumed or repeated run "
                              "skips compiling (default $SCAFFOLDER_CACHE/xla, i.e. "
@@ -238,7 +259,11 @@ def build(experiment: Experiment):
             return ppo_programs.make_ppo_setup(task, experiment.agent, experiment.run)
         except ValueError as error:  # the rollout must split into whole minibatches
             raise UsageError(f"the PPO settings (--run.num_envs, --agent.*): {error}") from None
-    agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
+    try:
+        agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
+    except ValueError as error:  # settings the task's observations cannot serve (e.g. keys)
+        raise UsageError(f"the agent settings (--agent.*) for {experiment.env}: {error}"
+                         ) from None
     try:
         return dreamer_programs.make_setup(task, agent, experiment.run, experiment.agent.batch_size,
                                experiment.agent.batch_length)

@@ -5,8 +5,11 @@ budget, replay size, envs, evaluation cadence); ``experiments/experiment.py`` re
 into one tree of frozen dataclasses (``Experiment``: ``run``, ``agent``, ``task``) and builds
 the run's ``Setup`` from it.
 
-The resolved tree is written to ``<logdir>/config.yaml``. Rerunning the same command (same
-logdir) resumes from the newest checkpoint. Bad input exits with code 2 naming the valid choices.
+The resolved tree is written to ``<logdir>/config.yaml`` and recorded in each checkpoint.
+Rerunning the same command (same logdir) resumes from the newest checkpoint, checked against
+that record; ``--resume_with_changes`` lets the learning rates, precision and loss scales
+differ (``experiments/resume_changes.py``). One process writes a logdir at a time
+(``scaffolder_jax/logdir_lock.py``). Bad input exits with code 2 naming the valid choices.
 
 Devices: the seeds are sharded over all visible devices (``--devices=N``: the first N; the seed
 count must be a multiple of N), each seed's envs as well over ``--run.env_devices`` of them. The
@@ -18,6 +21,10 @@ multi-host environment variables set (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PRO
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # first, before the imports below: a Ctrl-C in them exits quietly
+    from experiments import quiet_interrupt
+    quiet_interrupt.install()
+
 import dataclasses
 import os
 import pathlib
@@ -25,8 +32,12 @@ import sys
 
 import yaml
 
+from experiments import resume_changes
 from experiments.experiment import Experiment, build, build_parser, parse_args
 from experiments.settings import UsageError
+from scaffolder_jax import logdir_lock
+from scaffolder_jax.checks import INT32_MAX
+from scaffolder_jax.ppo.config import MODEL_FREE_METHODS
 from scaffolder_jax.runtime import checkpoint as checkpoint_lib
 
 # Fields that may change between the original command and a resume of it.
@@ -92,22 +103,36 @@ def _describe(changed: list[str], old: dict, new: dict) -> str:
     return "; ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in changed[:10])
 
 
-def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
-    """A logdir with checkpoints may only be resumed with the same config (up to
-    ``RESUMABLE_CHANGES``). One with logs but no checkpoint (a run stopped before its first)
-    starts over only with the same config, which writes the same logs again; any other run
-    there would overwrite logs it cannot reproduce, so it is refused."""
+def check_resume_config(logdir: pathlib.Path, experiment: Experiment,
+                        allow_changes: bool = False) -> dict[str, tuple]:
+    """A logdir with checkpoints may only be resumed with the config recorded in its newest
+    checkpoint (up to ``RESUMABLE_CHANGES``; with ``allow_changes``, also the settings
+    ``resume_changes.sound_on_resume`` names, which are returned as ``{key: (old, new)}``).
+    One with logs but no checkpoint (a run stopped before its first) starts over only with the
+    same config, which writes the same logs again; any other run there would overwrite logs it
+    cannot reproduce, so it is refused. A damaged config is one UsageError."""
+    try:
+        return _check_resume_config(logdir, experiment, allow_changes)
+    except resume_changes.ResumeRefused as error:
+        raise UsageError(str(error)) from None
+
+
+def _check_resume_config(logdir: pathlib.Path, experiment: Experiment,
+                         allow_changes: bool) -> dict[str, tuple]:
     path = logdir / "config.yaml"
     new = _flatten(to_plain(experiment))
     if not checkpoint_lib.finished_steps(logdir / "checkpoints"):
         logs = [name for name in LOG_FILES
                 if (logdir / name).exists() and (logdir / name).stat().st_size > 0]
         if not logs:
-            return  # nothing there to lose
-        old = _flatten(yaml.safe_load(path.read_text()) or {}) if path.exists() else None
+            return {}  # nothing there to lose
+        old = _flatten(resume_changes.load_config_yaml(logdir)) if path.exists() else None
         changed = _config_changes(old, new, experiment) if old is not None else None
-        if changed == []:
-            return  # the same run, stopped before its first checkpoint: it starts over
+        if changed == [] or (allow_changes and changed
+                             and all(map(resume_changes.sound_on_resume, changed))):
+            # the same run, stopped before its first checkpoint: it starts over (with the
+            # changes asked for), and removes what it logged before
+            return {}
         reason = ("no config.yaml says which run wrote them" if old is None
                   else f"they are of a run with another config ({_describe(changed, old, new)})")
         raise UsageError(f"{logdir} holds logs ({', '.join(logs)}) but no checkpoint to "
@@ -116,12 +141,27 @@ def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
     if not path.exists():
         raise UsageError(f"{logdir} holds checkpoints but no config.yaml to check them against; "
                          f"put the run's config.yaml back, or choose another --logdir")
-    old = _flatten(yaml.safe_load(path.read_text()) or {})
+    old_nested, source = resume_changes.trusted_config(logdir)
+    old = _flatten(old_nested)
+    # config.yaml must still say what the checkpoints hold (up to what may change on resume):
+    # an edited one would misstate the run, and a resume never trusts it over the record
+    written = _flatten(resume_changes.load_config_yaml(logdir))
+    edited = [key for key in _config_changes(old, written, experiment)
+              if not resume_changes.sound_on_resume(key)]
+    if edited and source != str(path):
+        raise UsageError(f"{path} no longer matches the config recorded in the checkpoints "
+                         f"({_describe(edited, old, written)}); put the run's config.yaml "
+                         f"back, or choose another --logdir")
     changed = _config_changes(old, new, experiment)
-    if changed:
+    accepted = {k: (old.get(k, field_default(experiment, k)), new.get(k)) for k in changed
+                if allow_changes and resume_changes.sound_on_resume(k)}
+    refused = [k for k in changed if k not in accepted]
+    if refused:
+        sound = [k for k in refused if resume_changes.sound_on_resume(k)]
+        hint = (f"; {', '.join(sound)} may change with {resume_changes.FLAG}" if sound else "")
         raise UsageError(f"{logdir} holds a run with a different config "
-                         f"({_describe(changed, old, new)}); resume with the original flags "
-                         f"or choose another --logdir")
+                         f"({_describe(refused, old, new)}); resume with the original flags "
+                         f"or choose another --logdir{hint}")
     # The replay holds min(replay_size, steps) steps (docs/algorithm.md §11), so a budget change below the
     # replay size would change the stored arrays' shapes: refuse it with the reason.
     replay_size = new.get("run.replay_size")
@@ -132,11 +172,24 @@ def check_resume_config(logdir: pathlib.Path, experiment: Experiment) -> None:
             f"{logdir}: changing --steps from {old_steps} to {new_steps} would resize the replay "
             f"(it holds min(replay_size={replay_size}, steps) steps); resume with "
             f"--steps={old_steps}, or start the run with --run.replay_size <= both budgets")
+    return accepted
 
 
 # --------------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------------
+
+
+def check_int32_fields(tree: Experiment) -> None:
+    """Every integer setting ends up an int32 on the device (a counter, a shape, a step
+    bound): one outside that range would fail in a trace or a compile, so it fails here."""
+    for key, value in _flatten(to_plain(tree)).items():
+        values = value if isinstance(value, list) else [value]
+        for item in values:
+            if (isinstance(item, int) and not isinstance(item, bool)
+                    and not -INT32_MAX - 1 <= item <= INT32_MAX):
+                raise UsageError(f"--{key}={item}: out of the int32 range the run computes "
+                                 f"in (at most {INT32_MAX:_})")
 
 
 def check_logdir(logdir: pathlib.Path) -> None:
@@ -177,22 +230,33 @@ def prepare(experiment: Experiment, argv: list[str]):
 
     from scaffolder_jax.runtime import distributed
 
-    cache = compile_cache_dir(build_parser().parse_known_args(argv)[0].compile_cache, os.environ,
+    flags = build_parser().parse_known_args(argv)[0]
+    cache = compile_cache_dir(flags.compile_cache, os.environ,
                               jax.config.jax_compilation_cache_dir)
     if cache is not None:
         jax.config.update("jax_compilation_cache_dir", str(cache))
     logdir = pathlib.Path(experiment.logdir)
     try:
+        check_int32_fields(experiment)
         if distributed.is_main_process():
             check_logdir(logdir)
-        check_resume_config(logdir, experiment)
+            # held until the process ends (main releases it earlier): the resume check, the
+            # config.yaml below and every log line are this process's alone
+            logdir_lock.acquire(logdir)
+        changes = check_resume_config(logdir, experiment, flags.resume_with_changes)
         setup = build(experiment)
-    except (UsageError, distributed.DeviceLayoutError) as error:
+    except (UsageError, distributed.DeviceLayoutError, logdir_lock.LogdirLocked) as error:
         print(f"error: {error}", file=sys.stderr)
         return None
+    if changes and distributed.is_main_process():
+        step = checkpoint_lib.finished_steps(logdir / "checkpoints")[-1]
+        print(resume_changes.record_changes(logdir, step, changes), flush=True)
     if distributed.is_main_process():
-        (logdir / "config.yaml").write_text(yaml.safe_dump(to_plain(experiment),
-                                                           sort_keys=False))
+        # whole or not at all: a resume refuses a damaged config.yaml, so a signal in the
+        # middle of this write must not leave one
+        written = logdir / f"config.yaml.{os.getpid()}.tmp"
+        written.write_text(yaml.safe_dump(to_plain(experiment), sort_keys=False))
+        written.replace(logdir / "config.yaml")
     return setup
 
 
@@ -205,6 +269,13 @@ def main(argv: list[str] | None = None) -> int:
     distributed.initialize()  # several hosts: join them before anything touches a device
     argv = sys.argv[1:] if argv is None else argv
     experiment = parse_args(argv)
+    try:
+        return _prepare_and_train(experiment, argv)
+    finally:
+        logdir_lock.release(experiment.logdir)
+
+
+def _prepare_and_train(experiment: Experiment, argv: list[str]) -> int:
     setup = prepare(experiment, argv)
     if setup is None:
         return 2
@@ -215,11 +286,15 @@ def main(argv: list[str] | None = None) -> int:
         host_loop.train(setup, pathlib.Path(experiment.logdir))
     except RunStopped as stopped:   # already reported by the loop's logger
         return stopped.exit_code
-    except checkpoint_lib.CheckpointError as error:
+    except (checkpoint_lib.CheckpointError, MemoryError) as error:  # the message says what
         print(f"error: {error}", file=sys.stderr)
         return 2
     except FloatingPointError as error:   # the loop's non-finite guard: a reason, not a bug
-        print(f"error: {error}", file=sys.stderr)
+        steps = checkpoint_lib.finished_steps(pathlib.Path(experiment.logdir) / "checkpoints")
+        changes = resume_changes.nonfinite_changes(
+            experiment.agent, experiment.method in MODEL_FREE_METHODS)
+        advice = resume_changes.nonfinite_advice(argv, changes, steps[-1] if steps else None)
+        print(f"error: {error} {advice}", file=sys.stderr)
         return 1
     return 0
 

@@ -26,8 +26,7 @@ import pathlib
 import statistics
 import sys
 
-import yaml
-
+from experiments import safe_yaml
 from scaffolder_jax.runtime.logger import standard_error
 
 
@@ -38,8 +37,8 @@ def read_jsonl(path: pathlib.Path) -> list[dict]:
 
 
 def read_config(logdir: pathlib.Path) -> dict:
-    path = logdir / "config.yaml"
-    return (yaml.safe_load(path.read_text()) or {}) if path.exists() else {}
+    return safe_yaml.load_mapping_or_warn(logdir / "config.yaml",
+                                          lambda line: print(line, file=sys.stderr))
 
 
 def run_label(logdir: pathlib.Path) -> str:

@@ -24,6 +24,10 @@ analysis lines above that step are dropped first, since training recomputes them
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # first, before the imports below: a Ctrl-C in them exits quietly
+    from experiments import quiet_interrupt
+    quiet_interrupt.install()
+
 import argparse
 import dataclasses
 import json

@@ -121,6 +121,10 @@ def test_no_jsonl_holds_a_step_twice_and_nothing_unfinished_is_left(chain):
         assert records and max(counts.values()) == 1, name
     checkpoints = interrupted / "checkpoints"
     assert not list(checkpoints.glob(f"*{checkpoint_lib.TEMPORARY_MARKER}*"))
+    # every checkpoint carries the config it was written with, which a resume checks against
+    for step in checkpoint_lib.finished_steps(checkpoints):
+        assert ((checkpoints / str(step) / checkpoint_lib.RECORD_NAME).read_text()
+                == (interrupted / "config.yaml").read_text())
     events_files = list((interrupted / "tb").rglob("events.out.tfevents.*"))
     assert events_files and all(path.stat().st_size > 0 for path in events_files)
 

@@ -70,6 +70,7 @@ from scaffolder_jax.runtime.chunk import (
 )
 from scaffolder_jax.runtime.config import ChunkCounts, Programs, RunConfig, Setup
 from scaffolder_jax.runtime.evaluation import eval_blocks
+from scaffolder_jax.checks import INT32_MAX
 
 # --------------------------------------------------------------------------------------------
 # Schedule
@@ -93,11 +94,31 @@ class Schedule(ChunkCounts):
         return fractions.Fraction(replayed, self.steps_per_iter * self.num_envs)
 
 
+def check_update_count(run: RunConfig, ratio: fractions.Fraction, batch_size: int,
+                       batch_length: int) -> None:
+    """The train ratio must give at least one update, and the run's updates must fit the int32
+    counter that counts them (ValueError naming the range otherwise)."""
+    replayed_per_update = batch_size * batch_length
+    updates = ratio * run.steps / replayed_per_update
+    if updates < 1:   # ratio is kept to 1/1000, so a smaller one is 0
+        least = max(0.001, replayed_per_update / run.steps)
+        raise ValueError(f"train_ratio={run.train_ratio:g} gives no update in a budget of "
+                         f"steps={run.steps:,} (each update replays batch_size*batch_length="
+                         f"{replayed_per_update} steps); use a train_ratio of at least "
+                         f"{least:.3g}")
+    if updates > INT32_MAX:
+        raise ValueError(f"train_ratio={run.train_ratio:g} gives {float(updates):.3g} updates "
+                         f"over steps={run.steps:,}, more than the int32 update counter holds "
+                         f"({INT32_MAX:,}); use a train_ratio of at most "
+                         f"{INT32_MAX * replayed_per_update / run.steps:.3g}")
+
+
 def make_schedule(run: RunConfig, batch_size: int, batch_length: int) -> Schedule:
     """K = the smallest number of batched env steps for which N*K*ratio/(B*T) updates is a whole
     number U (docs/algorithm.md §5.3: ratio 512, 4 envs -> K=1, U=2; ratio 16 -> K=16,
     U=1)."""
     ratio = fractions.Fraction(run.train_ratio).limit_denominator(1000)
+    check_update_count(run, ratio, batch_size, batch_length)
     per_batched_step = run.num_envs * ratio / (batch_size * batch_length)
     steps, updates = per_batched_step.denominator, per_batched_step.numerator
     iters = max(1, run.chunk_steps // (steps * run.num_envs))

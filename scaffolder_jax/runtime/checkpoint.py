@@ -36,6 +36,9 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 TEMPORARY_MARKER = ".orbax-checkpoint-tmp"   # in the names of orbax's unfinished saves
+# The run's config as it was when a checkpoint was written, inside that checkpoint's folder: a
+# resume checks itself against this, not against <logdir>/config.yaml, which anyone may edit.
+RECORD_NAME = "run_config.yaml"
 
 
 class CheckpointError(Exception):
@@ -49,6 +52,24 @@ def finished_steps(directory: str | pathlib.Path) -> list[int]:
     if not directory.is_dir():
         return []
     return sorted(int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def write_record(step_directory: pathlib.Path, text: str) -> None:
+    """Write ``text`` as the checkpoint's ``RECORD_NAME`` (whole or not at all)."""
+    tmp = step_directory / (RECORD_NAME + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(step_directory / RECORD_NAME)
+
+
+def newest_record(directory: str | pathlib.Path) -> tuple[int, str] | None:
+    """``(step, text)`` of the newest finished checkpoint under ``directory`` that holds a
+    record, or None where none does (checkpoints written before records were kept)."""
+    directory = pathlib.Path(directory)
+    for step in reversed(finished_steps(directory)):
+        path = directory / str(step) / RECORD_NAME
+        if path.is_file():
+            return step, path.read_bytes().decode("utf-8", errors="replace")
+    return None
 
 
 def remove_unfinished(directory: str | pathlib.Path) -> list[str]:
@@ -127,7 +148,8 @@ def with_empty_arrays(restored, target):
 class Checkpointer:
     """Save and restore pytrees under ``directory/<step>``; step = env steps of the run."""
 
-    def __init__(self, directory: str | pathlib.Path, keep: int = 2):
+    def __init__(self, directory: str | pathlib.Path, keep: int = 2, record: str | None = None):
+        """``record``: text written beside each checkpoint (``RECORD_NAME``), None for none."""
         if keep < 1:
             raise ValueError(f"keep must be >= 1 checkpoint, got {keep}")
         self.directory = pathlib.Path(directory).absolute()
@@ -136,6 +158,7 @@ class Checkpointer:
                                                enable_async_checkpointing=False)
         self._manager = ocp.CheckpointManager(self.directory, options=options)
         self.keep = keep
+        self.record = record
         self._prune()
 
     def _prune(self) -> None:
@@ -158,9 +181,34 @@ class Checkpointer:
         return sorted(self._manager.all_steps())
 
     def save(self, step: int, state) -> None:
-        self._manager.save(int(step), args=ocp.args.StandardSave(without_empty_arrays(state)),
-                           force=True)
-        self._manager.wait_until_finished()
+        """Write the checkpoint at ``step``; :class:`CheckpointError` in one line where it
+        cannot be written (a full disk), naming the checkpoint that is kept instead. Orbax's
+        threads print hundreds of lines when a write fails: stderr is held back meanwhile."""
+        kept = self.all_steps()
+        with stderr_held_back() as written:
+            try:
+                self._manager.save(int(step),
+                                   args=ocp.args.StandardSave(without_empty_arrays(state)),
+                                   force=True)
+                self._manager.wait_until_finished()
+                if self.record is not None:
+                    write_record(self.directory / str(int(step)), self.record)
+                failure = None
+            except Exception as error:  # noqa: BLE001 - any write failure: one line, below
+                failure = first_line(error)
+        if failure is None:
+            sys.stderr.write("".join(written))   # a clean save's messages are not lost
+            return
+        remove_unfinished(self.directory)   # the half-written save holds nothing to keep
+        if int(step) not in kept:   # finished, but without its record: not to be trusted
+            shutil.rmtree(self.directory / str(int(step)), ignore_errors=True)
+        kept = [k for k in kept if k != int(step)]
+        fallback = (f"the checkpoint at env step {kept[-1]:,} is kept: free space (or fix the "
+                    f"cause), then rerun the same command to resume from it" if kept else
+                    "there is no earlier checkpoint: free space (or fix the cause), then rerun "
+                    "the same command to start over")
+        raise CheckpointError(f"could not write the checkpoint at env step {int(step):,} in "
+                              f"{self.directory} ({failure}); {fallback}")
 
     def restore_latest(self, abstract_state, log=print):
         """The newest checkpoint that loads, falling back to older ones; each that fails is

@@ -5,6 +5,8 @@ device-memory plan checked before anything is allocated.
 from __future__ import annotations
 
 import concurrent.futures
+import os
+import pathlib
 import math
 import time
 
@@ -42,14 +44,45 @@ def memory_plan(abstract_state: RunState, compiled_chunk=None) -> dict:
     return plan
 
 
+def with_evaluation(plan: dict, setup: Setup, abstract_state: RunState) -> dict:
+    """``plan`` with the evaluation envs' states added (they live beside the run state while an
+    evaluation runs): the train envs' bytes scaled to the eval batch, with no extra trace.
+    Thousands of eval episodes otherwise pass the plan and fail in the evaluation's compile."""
+    env = getattr(abstract_state, "env", None)
+    if env is None or not setup.run.num_envs:
+        return plan
+    eval_envs = setup.eval_env.batch_shape[0]
+    extra = tree_bytes(env) * eval_envs // setup.run.num_envs
+    return {**plan, "eval": extra, "total": plan["total"] + extra}
+
+
+def available_host_memory() -> int | None:
+    """Bytes of host memory available now (``MemAvailable``), or None where unknown."""
+    try:
+        for line in pathlib.Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def device_memory_limit(device=None) -> int | None:
-    """Bytes the device may allocate, or None where the backend does not say (CPU)."""
+    """Bytes the device may allocate: its own limit, the host's available memory for a CPU
+    device (whose arrays live there), or None where neither is known."""
     device = device or jax.devices()[0]
     try:
         stats = device.memory_stats()
     except Exception:  # noqa: BLE001 - some backends raise instead of returning None
-        return None
-    return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
+        stats = None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"])
+    # every CPU device of the process shares the host's memory: each may plan its share
+    return (available_host_memory() // max(1, jax.local_device_count())
+            if device.platform == "cpu" and available_host_memory() else None)
 
 
 def check_memory(plan: dict, limit: int | None, fraction: float = 0.9) -> None:
@@ -61,7 +94,8 @@ def check_memory(plan: dict, limit: int | None, fraction: float = 0.9) -> None:
         raise MemoryError(
             f"the run needs {plan['total']:,} bytes of memory per device (replay "
             f"{plan['replay']:,}, agent {plan['agent']:,}, rest of the state {rest:,}, chunk "
-            f"temporaries {plan['temp']:,}) but the device allows {limit:,} bytes (x {fraction} "
+            f"temporaries {plan['temp']:,}, evaluation envs {plan.get('eval', 0):,}) but the "
+            f"device allows {limit:,} bytes (x {fraction} "
             f"usable); lower --run.replay_size, --seeds, the model size or --run.num_envs, or "
             f"spread the seeds over more --devices")
 

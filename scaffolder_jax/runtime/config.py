@@ -14,7 +14,8 @@ from typing import Any, Callable, Protocol
 import jax
 
 from envs_mjx import core
-from scaffolder_jax.checks import AT_LEAST_1, NON_NEGATIVE, POSITIVE, check_ranges
+from scaffolder_jax.checks import (A_BUDGET, A_COUNT, INT32_MAX, NON_NEGATIVE,
+                                   NON_NEGATIVE_COUNT, POSITIVE, check_ranges)
 
 COUNTERS = ("env_steps", "updates", "prefill_steps", "explore_steps", "target_steps",
             "explore_episodes", "target_episodes", "nonfinite", "nonfinite_streak",
@@ -89,16 +90,26 @@ class RunConfig:
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
         check_ranges(self, {
-            "steps": AT_LEAST_1, "num_envs": AT_LEAST_1, "train_ratio": POSITIVE,
-            "replay_size": AT_LEAST_1, "expl_until": NON_NEGATIVE, "eval_every": AT_LEAST_1,
-            "eval_episodes": AT_LEAST_1, "save_every": NON_NEGATIVE,
-            "save_every_steps": NON_NEGATIVE, "chunk_steps": AT_LEAST_1,
-            "max_nonfinite_streak": NON_NEGATIVE, "video_fps": AT_LEAST_1,
+            "steps": A_BUDGET, "num_envs": A_COUNT, "train_ratio": POSITIVE,
+            "replay_size": A_COUNT, "expl_until": NON_NEGATIVE_COUNT, "eval_every": A_COUNT,
+            "eval_episodes": A_COUNT, "save_every": NON_NEGATIVE,
+            "save_every_steps": NON_NEGATIVE_COUNT, "chunk_steps": A_COUNT,
+            "max_nonfinite_streak": NON_NEGATIVE_COUNT, "video_fps": A_COUNT,
             "memory_fraction": (lambda v: 0 < v <= 1, "in (0, 1]"),
-            "devices": NON_NEGATIVE, "env_devices": AT_LEAST_1})
+            "devices": NON_NEGATIVE_COUNT, "env_devices": A_COUNT})
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"invalid config: seeds must be distinct and non-empty, got "
                              f"{self.seeds}")
+        if not all(0 <= seed <= INT32_MAX for seed in self.seeds):  # PRNG keys take int32
+            raise ValueError(f"invalid config: seeds must be integers in [0, {INT32_MAX:_}], "
+                             f"got {self.seeds}")
+
+
+
+
+# --------------------------------------------------------------------------------------------
+# What a method family contributes, and the static setup
+# --------------------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,6 +20,7 @@ from scaffolder_jax.runtime.compilation import (
     compile_run,
     device_memory_limit,
     memory_plan,
+    with_evaluation,
 )
 from scaffolder_jax.runtime.config import POLICIES, RunConfig, RunState, Setup
 from scaffolder_jax.runtime.evaluation import run_evaluation
@@ -73,8 +74,7 @@ def check_nonfinite(counters: dict, run: RunConfig, logger, previous_total=None)
         raise FloatingPointError(
             f"seed(s) {bad}: {int(streak.max())} consecutive non-finite updates (limit "
             f"run.max_nonfinite_streak={limit}) at env step {int(counters['env_steps'][0])}; "
-            f"stopping. Resume from the last checkpoint with a lower learning rate or float32 "
-            f"precision, or set --run.max_nonfinite_streak=0 to never stop.")
+            f"stopping (a lower learning rate or float32 precision may help).")
 
 
 def iterations_until(setup: Setup, step: int, target: int) -> int:
@@ -115,10 +115,12 @@ def _prepare(setup: Setup, checkpointer, logger) -> tuple[Compiled, RunState]:
     """Start compiling, check that the run state fits the device, then restore the newest
     checkpoint or initialise (both while the chunk still compiles)."""
     abstract = abstract_run_state(setup)
+    # the state alone, before anything compiles or is allocated; the chunk's temporaries once
+    # it has compiled
+    check_memory(with_evaluation(memory_plan(abstract), setup, abstract), device_memory_limit(),
+                 setup.run.memory_fraction)
     fresh = checkpointer.latest_step() is None  # a resumed run needs no initialiser
     compiled = compile_run(setup, abstract, report=logger.print, fresh=fresh)
-    # the state alone, before it is allocated; the chunk's temporaries once it has compiled
-    check_memory(memory_plan(abstract), device_memory_limit(), setup.run.memory_fraction)
     return compiled, _restore_or_init(setup, checkpointer, abstract, logger, compiled.init)
 
 
@@ -156,6 +158,15 @@ def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: i
     return state, counters
 
 
+def run_record(logdir: pathlib.Path) -> str | None:
+    """What each checkpoint records of the run: the config.yaml the command wrote before
+    training (None where there is none, or on a process other than the first)."""
+    path = logdir / "config.yaml"
+    if not distributed.is_main_process() or not path.is_file():
+        return None
+    return path.read_text()
+
+
 def train(setup: Setup, logdir, logger=None,
           after_evaluation: Callable[[RunState, int], None] | None = None,
           stop: StopRequest | None = None) -> RunState | None:
@@ -177,7 +188,7 @@ def train(setup: Setup, logdir, logger=None,
     """
     run = setup.run
     logdir = pathlib.Path(logdir)
-    checkpointer = Checkpointer(logdir / "checkpoints")
+    checkpointer = Checkpointer(logdir / "checkpoints", record=run_record(logdir))
     latest = checkpointer.latest_step()
     if latest is not None and latest >= run.steps:
         (logger or Logger(process_logdir(logdir), run.seeds, tensorboard=False)).print(

@@ -54,12 +54,24 @@ def _step_of(line: str) -> int | None:
         return None
 
 
+def _text_lines(raw: bytes) -> list[str]:
+    """The lines of ``raw``; one that is not valid UTF-8 (a damaged file) becomes an empty
+    line, which no parse accepts, so it is dropped like a torn one."""
+    lines = []
+    for line in raw.split(b"\n"):
+        try:
+            lines.append(line.decode("utf-8"))
+        except UnicodeDecodeError:
+            lines.append("\x00")
+    return lines
+
+
 def truncate_jsonl(path: pathlib.Path, max_step: int) -> int:
-    """Drop lines whose ``step`` is above ``max_step``, and lines that do not parse; return how
-    many were dropped."""
+    """Drop lines whose ``step`` is above ``max_step``, and lines that do not parse (torn by a
+    kill, or not UTF-8 or JSON at all); return how many were dropped."""
     if not path.exists():
         return 0
-    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    lines = [line for line in _text_lines(path.read_bytes()) if line.strip()]
     kept = [line for line in lines if (step := _step_of(line)) is not None and step <= max_step]
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text("".join(line + "\n" for line in kept))
@@ -96,6 +108,7 @@ class Logger:
         self.tensorboard = tensorboard
         self._writers = {}
         self._purge_from: int | None = None
+        self.nonfinite_scalars = 0   # left out of TensorBoard (see _add_scalar)
 
     def _open_writers(self, purge_from: int | None = None) -> dict:
         """One SummaryWriter per seed and one for the mean. ``purge_from``: TensorBoard hides
@@ -124,7 +137,8 @@ class Logger:
         for name in ("metrics.jsonl", "scores.jsonl"):
             dropped = truncate_jsonl(self.logdir / name, step)
             if dropped:
-                self.print(f"resume: dropped {dropped} line(s) of {name} after step {step}")
+                self.print(f"resume: dropped {dropped} line(s) of {name} after step {step} "
+                           f"or unreadable (torn, not UTF-8 or not JSON)")
         for path in sorted((self.logdir / "videos").glob("*.gif")):
             if (video := video_step(path)) is not None and video > step:
                 path.unlink()
@@ -155,11 +169,23 @@ class Logger:
             self._writers = self._open_writers(self._purge_from)
         for seed, values in zip(self.seeds, per_seed):
             for key, value in values.items():
-                self._writers[f"seed_{seed}"].add_scalar(prefix + key, float(value), step)
+                self._add_scalar(f"seed_{seed}", prefix + key, float(value), step)
         keys = dict.fromkeys(key for values in per_seed for key in values)
         for key in keys:  # the mean over the seeds that report the key this time
             mean = float(np.mean([float(v[key]) for v in per_seed if key in v]))
-            self._writers["mean"].add_scalar(prefix + key, mean, step)
+            self._add_scalar("mean", prefix + key, mean, step)
+
+    def _add_scalar(self, writer: str, tag: str, value: float, step: int) -> None:
+        """One TensorBoard scalar. A non-finite one is left out and counted: tensorboardX
+        would print a warning for each (a thousand lines once a loss goes NaN), and
+        metrics.jsonl keeps the value ("nan") anyway."""
+        if math.isfinite(value):
+            self._writers[writer].add_scalar(tag, value, step)
+            return
+        if not self.nonfinite_scalars:
+            self.print(f"warning: non-finite values ({tag} = {value} at step {step:,}) are "
+                       f"left out of TensorBoard; metrics.jsonl keeps them")
+        self.nonfinite_scalars += 1
 
     def write_metrics(self, step: int, per_seed: list[dict]) -> None:
         """``per_seed[k]``: flat dict of floats for ``seeds[k]``."""
