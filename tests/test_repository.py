@@ -314,3 +314,10 @@ def test_the_package_names_its_version_and_licence():
     assert scaffolder_jax.__version__ == project["version"]
     assert project["license"] == "Apache-2.0" and project["license-files"] == ["LICENSE"]
     assert (ROOT / "LICENSE").read_text().split()[:4] == ["Apache", "License", "Version", "2.0,"]
+
+
+def test_the_first_two_bash_blocks_of_the_readme_are_the_setup_and_test_commands():
+    # CI runs exactly these two blocks (.ci/run), so no other bash block may come before them
+    blocks = re.findall(r"^```bash\n(.*?)^```$", (ROOT / "README.md").read_text(), re.M | re.S)
+    assert blocks[0].strip() == "bash scripts/setup.sh"
+    assert blocks[1].strip().startswith(".venv/bin/python -m pytest")
