@@ -24,21 +24,11 @@ import yaml
 from experiments import run as cli
 from scaffolder_jax import logdir_lock
 from scaffolder_jax.runtime import host_loop
+from tests.cli_calls import exit_code, must_not_train
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
 NAV = ["--env=blind_nav", "--configs=debug"]
 REPO = pathlib.Path(__file__).resolve().parent.parent
-
-
-def _must_not_train(*args, **kwargs):
-    raise AssertionError("bad input reached training")
-
-
-def _exit_code(call) -> int:
-    try:
-        return call()
-    except SystemExit as exit_info:   # argparse's own errors
-        return exit_info.code
 
 
 def _one_error_line(err: str) -> str:
@@ -72,7 +62,7 @@ def lock_holder(tmp_path):
 def test_a_second_process_on_a_logdir_exits_2_naming_the_holders_pid(lock_holder, capsys,
                                                                       monkeypatch):
     logdir, holder = lock_holder
-    monkeypatch.setattr(host_loop, "train", _must_not_train)
+    monkeypatch.setattr(host_loop, "train", must_not_train)
     assert cli.main([*NAV, f"--logdir={logdir}"]) == 2
     line = _one_error_line(capsys.readouterr().err)
     assert f"in use by process {holder.pid}" in line and "--logdir" in line
@@ -117,9 +107,9 @@ def _fake_checkpointed_run(logdir: pathlib.Path, argv: list[str], step: int = 11
     (logdir / "metrics.jsonl").write_text('{"step": 78, "seed": 0}\n')
 
 
-def _main(argv: list[str], monkeypatch, train=_must_not_train) -> int:
+def _main(argv: list[str], monkeypatch, train=must_not_train) -> int:
     monkeypatch.setattr(host_loop, "train", train)
-    return _exit_code(lambda: cli.main(argv))
+    return exit_code(lambda: cli.main(argv))
 
 
 def test_an_edited_config_yaml_is_refused_not_trusted(tmp_path, capsys, monkeypatch):
@@ -308,7 +298,7 @@ def test_values_the_code_cannot_hold_exit_2_before_compiling(argv, expected, tmp
 
     monkeypatch.setattr(host_loop, "compile_run", must_not_compile)
     logdir = [] if any(a.startswith("--logdir") for a in argv) else [f"--logdir={tmp_path}/r"]
-    code = _exit_code(lambda: cli.main([*NAV, *argv, *logdir, "--compile_cache=none"]))
+    code = exit_code(lambda: cli.main([*NAV, *argv, *logdir, "--compile_cache=none"]))
     err = capsys.readouterr().err
     assert code == 2 and "Traceback" not in err and expected in err, err
     assert len([line for line in err.splitlines() if line.startswith(("error", "python"))]) == 1

@@ -29,6 +29,7 @@ from scaffolder_jax.runtime.config import RunConfig
 from scaffolder_jax.runtime.host_loop import checkpoint_due
 from scaffolder_jax.runtime.logger import Logger, read_jsonl, truncate_jsonl
 from scaffolder_jax.runtime.signals import StopRequest, handle_stop_signals
+from tests.cli_calls import exit_code, must_not_train
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONUNBUFFERED": "1"}
 # debug: 2 envs, a chunk of 32 env steps, a prefill of 46: 430 env steps = prefill + 12 chunks.
@@ -193,31 +194,20 @@ MALFORMED = [
 
 @pytest.mark.parametrize("argv, flag", MALFORMED, ids=[" ".join(a) for a, _ in MALFORMED])
 def test_malformed_input_exits_2_naming_the_flag(argv, flag, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(host_loop, "train", _must_not_train)
-    code = _exit_code(lambda: cli.main([*NAV, *argv, f"--logdir={tmp_path / 'run'}"]))
+    monkeypatch.setattr(host_loop, "train", must_not_train)
+    code = exit_code(lambda: cli.main([*NAV, *argv, f"--logdir={tmp_path / 'run'}"]))
     err = capsys.readouterr().err
     assert code == 2, err
     assert "Traceback" not in err and flag in err
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
-def _must_not_train(*args, **kwargs):
-    raise AssertionError("bad input reached training")
-
-
-def _exit_code(call) -> int:
-    try:
-        return call()
-    except SystemExit as exit_info:   # argparse's own errors
-        return exit_info.code
-
-
 def test_a_logdir_that_is_a_file_or_unwritable_exits_2(tmp_path, capsys):
     a_file = tmp_path / "file"
     a_file.write_text("")
-    assert _exit_code(lambda: cli.main([*NAV, f"--logdir={a_file}"])) == 2
+    assert exit_code(lambda: cli.main([*NAV, f"--logdir={a_file}"])) == 2
     assert "--logdir" in capsys.readouterr().err
-    assert _exit_code(lambda: cli.main([*NAV, f"--logdir={a_file / 'below'}"])) == 2
+    assert exit_code(lambda: cli.main([*NAV, f"--logdir={a_file / 'below'}"])) == 2
     assert "cannot be written" in capsys.readouterr().err
 
 
@@ -225,14 +215,14 @@ def test_a_logdir_that_is_a_file_or_unwritable_exits_2(tmp_path, capsys):
 def test_an_incomplete_asset_folder_exits_2_naming_it(damage, tmp_path, capsys, monkeypatch):
     from envs_mjx import assets
 
-    monkeypatch.setattr(host_loop, "train", _must_not_train)
+    monkeypatch.setattr(host_loop, "train", must_not_train)
     folder = tmp_path / "assets"
     folder.mkdir()
     if damage == "missing_file":
         assets.export(folder)
         (folder / "fetch" / "pick_and_place.xml").unlink()
     monkeypatch.setenv(assets.ENV_VAR, str(folder))
-    code = _exit_code(lambda: cli.main(["--env=wrist_pick_place", "--configs=debug",
+    code = exit_code(lambda: cli.main(["--env=wrist_pick_place", "--configs=debug",
                                         f"--logdir={tmp_path / 'run'}"]))
     err = capsys.readouterr().err
     assert code == 2 and "Traceback" not in err and assets.ENV_VAR in err
@@ -240,7 +230,7 @@ def test_an_incomplete_asset_folder_exits_2_naming_it(damage, tmp_path, capsys, 
 
 
 def test_help_lists_the_run_settings_with_defaults_and_units(capsys):
-    assert _exit_code(lambda: cli.main(["--help"])) == 0
+    assert exit_code(lambda: cli.main(["--help"])) == 0
     out = capsys.readouterr().out
     for field in ("save_every (default 900.0): seconds", "save_every_steps (default 0): env steps",
                   "eval_every (default 15000): env steps"):
