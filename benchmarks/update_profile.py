@@ -3,7 +3,8 @@ kernel's time summed by the piece of the update it belongs to.
 
     python -m benchmarks.update_profile --out DIR [--env=blind_cube] [--method=scaffolder] \
         [--size=large] [--seeds=1] [--iters=5] [--precision=bfloat16] [--top=25] \
-        [--agent.rssm.unroll=4 ...]
+        [--agent.rssm.unroll=4 ...] [--keep_trace]
+    python -m benchmarks.update_profile --from_trace FILE.xplane.pb.gz --iters=5 [--hlo FILE]
 
 ``throughput.py`` says how fast an update is and ``update_flops.py`` how much matmul work it
 holds; neither says where the rest of the time goes. This script compiles the update as
@@ -30,7 +31,10 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
+import gzip
+import os
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -103,10 +107,52 @@ def _stats(event) -> dict:
 
 def kernel_leaves(events: list) -> list:
     """The events of one timeline that contain no other event: a CPU trace nests a while
-    loop's body thunks inside the loop's own event, which would count their time twice."""
+    loop's body thunks inside the loop's own event, which would count their time twice.
+
+    Only containment drops an event, not overlap: on a GPU the kernels of one CUDA graph
+    (XLA's command buffers) are stamped so that each starts a fraction of a microsecond before
+    the previous one ends, and most of them overlap their successor that way."""
     ordered = sorted(events, key=lambda e: (e["start_ns"], -e["duration_ns"]))
+
+    def contains(event, after) -> bool:
+        end = event["start_ns"] + event["duration_ns"]
+        return after["start_ns"] < end and after["start_ns"] + after["duration_ns"] <= end
+
     return [event for event, after in zip(ordered, ordered[1:] + [None])
-            if after is None or after["start_ns"] >= event["start_ns"] + event["duration_ns"]]
+            if after is None or not contains(event, after)]
+
+
+# Kernel families by name, first match wins: what kind of work the device time is spent on,
+# readable without the program's HLO (a saved trace alone).
+KERNEL_KINDS = (
+    ("library_gemm", re.compile(r"^(nvjet|sm\d+_xmma|cutlass|ampere_|sm90_|gemm_kernel|"
+                                r"cublas)", re.IGNORECASE)),
+    ("triton_gemm", re.compile(r"^(gemm_fusion|triton_gemm|cublas_gemm|.*_gemm_)")),
+    ("reduction_fusion", re.compile(r"^input_")),
+    ("elementwise_fusion", re.compile(r"^(loop_|wrapped_|fusion)")),
+    ("softmax_fusion", re.compile(r"^triton_softmax")),
+    ("copy_or_memset", re.compile(r"^(memcpy|Memcpy|Memset|memset|copy)")),
+)
+
+
+def kernel_kind(name: str) -> str:
+    for kind, pattern in KERNEL_KINDS:
+        if pattern.match(name):
+            return kind
+    return "other"
+
+
+def kinds_table(kernels: list[dict], iters: int) -> list[dict]:
+    """Per kernel family (``KERNEL_KINDS``): ms and kernels per update and the mean kernel's
+    µs, largest first."""
+    per_kind = collections.defaultdict(lambda: [0.0, 0])
+    for kernel in kernels:
+        entry = per_kind[kernel_kind(kernel["name"])]
+        entry[0] += kernel["duration_ns"]
+        entry[1] += 1
+    return [{"kind": kind, "ms": ns / 1e6 / iters, "kernels": count / iters,
+             "mean_us": ns / count / 1e3}
+            for kind, (ns, count) in sorted(per_kind.items(), key=lambda kv: -kv[1][0])]
 
 
 def _hlo_op(stats: dict) -> str | None:
@@ -213,12 +259,13 @@ def attribute(kernels: list[dict], instructions: dict, iters: int, phases=UPDATE
     return {"device_ms": device_ns / 1e6 / iters, "busy_ms": busy_ns(kernels) / 1e6 / iters,
             "kernels": len(kernels) / iters,
             "matmul_ms": sum(row["matmul_ms"] for row in table), "phases": table,
-            "top": top_ops}
+            "top": top_ops, "kinds": kinds_table(kernels, iters)}
 
 
-def trace(fn, state, iters: int):
+def trace(fn, state, iters: int, keep_as: str | None = None):
     """Run ``state = fn(state)`` ``iters`` times under the profiler; returns (state, profile,
-    wall seconds per call)."""
+    wall seconds per call). ``keep_as``: a path to keep the trace at, gzipped, for reading it
+    again later (:func:`from_trace`)."""
     folder = tempfile.mkdtemp(prefix="update_profile_")
     with jax.profiler.trace(folder):
         start = time.perf_counter()
@@ -228,13 +275,30 @@ def trace(fn, state, iters: int):
     files = glob.glob(f"{folder}/**/*.xplane.pb", recursive=True)
     if len(files) != 1:
         raise RuntimeError(f"expected one .xplane.pb trace under {folder}, found {files}")
+    if keep_as:
+        with open(files[0], "rb") as source, gzip.open(keep_as, "wb") as kept:
+            shutil.copyfileobj(source, kept)
     return state, jax.profiler.ProfileData.from_file(files[0]), wall_s
 
 
-def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
+def kept_names(out: str, env_name: str, method: str, size: str) -> tuple[str, str]:
+    """Where ``--keep_trace`` puts one configuration's trace and HLO text: flat files in the
+    records' folder."""
+    name = f"{common.utc_date()}-{common.card_name()}-{env_name}-{method}-{size}"
+    stem = os.path.join(out, name)
+    return stem + ".xplane.pb.gz", stem + ".hlo.txt.gz"
+
+
+def measure(env_name, method, size, seeds, precision, iters, top, overrides=(), keep_in=None):
     _, config, _, update, (states, batch, keys, env_steps), compile_s = compiled_update(
         env_name, method, size, seeds, precision, overrides)
-    instructions = hlo_instructions(update.as_text())
+    hlo_text = update.as_text()
+    instructions = hlo_instructions(hlo_text)
+    trace_file = None
+    if keep_in:
+        trace_file, hlo_file = kept_names(keep_in, env_name, method, config.size)
+        with gzip.open(hlo_file, "wt") as kept:
+            kept.write(hlo_text)
 
     def run(states):
         return update(states, batch, keys, env_steps)[0]
@@ -246,7 +310,7 @@ def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
         states = jax.block_until_ready(run(states))
     untraced_s = (time.perf_counter() - start) / iters
     try:
-        states, profile, wall_s = trace(run, states, iters)
+        states, profile, wall_s = trace(run, states, iters, keep_as=trace_file)
     except Exception as error:  # noqa: BLE001 - a host without the profiler's libraries
         print(f"update_profile: no trace ({type(error).__name__}: {error})",
               file=sys.stderr, flush=True)
@@ -266,6 +330,23 @@ def measure(env_name, method, size, seeds, precision, iters, top, overrides=()):
             "git_sha": common.git_sha(), "command": common.command_line()}
 
 
+def from_trace(trace_path: str, iters: int, hlo_path: str | None = None, top: int = 25) -> dict:
+    """The summary of a trace kept by ``--keep_trace`` (``iters`` updates traced): kernel time,
+    busy time, kernel families and, given the program's kept HLO text, the phases."""
+    opener = gzip.open if trace_path.endswith(".gz") else open
+    with opener(trace_path, "rb") as kept:
+        profile = jax.profiler.ProfileData.from_serialized_xspace(kept.read())
+    instructions = {}
+    if hlo_path:
+        with (gzip.open if hlo_path.endswith(".gz") else open)(hlo_path, "rt") as kept:
+            instructions = hlo_instructions(kept.read())
+    return attribute(kernel_events(profile), instructions, iters, top=top)
+
+
+def kinds_report(kinds: list[dict]) -> str:
+    return common.markdown_table(kinds, ["kind", "ms", "kernels", "mean_us"])
+
+
 def report(record: dict) -> str:
     changed = " ".join(record.get("overrides", []))
     if "profile_error" in record:
@@ -278,13 +359,15 @@ def report(record: dict) -> str:
             f"matmul {record['matmul_ms']:.2f} ms")
     top = common.markdown_table(record["top"], ["hlo_op", "opcode", "ms", "kernels", "matmul",
                                                 "op_name"])
-    return "\n\n".join([head, common.markdown_table(record["phases"], COLUMNS), top])
+    return "\n\n".join([head, kinds_report(record["kinds"]),
+                         common.markdown_table(record["phases"], COLUMNS), top])
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m benchmarks.update_profile",
                                      description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", required=True, help="folder for the JSONL records")
+    parser.add_argument("--out", default="", help="folder for the JSONL records (required "
+                                                  "unless --from_trace)")
     parser.add_argument("--env", default="blind_cube")
     parser.add_argument("--method", default="scaffolder", help="comma list")
     parser.add_argument("--size", default="", help="comma list (default: the task's size)")
@@ -292,15 +375,31 @@ def main(argv=None):
     parser.add_argument("--precision", default="bfloat16")
     parser.add_argument("--iters", type=int, default=5, help="traced updates")
     parser.add_argument("--top", type=int, default=25, help="instructions listed by time")
+    parser.add_argument("--keep_trace", action="store_true",
+                        help="also keep each trace and the program's HLO text (gzipped) in --out")
+    parser.add_argument("--from_trace", default="",
+                        help="read a kept trace instead of running anything (--iters: the "
+                             "updates it holds); no record is written")
+    parser.add_argument("--hlo", default="", help="with --from_trace: the kept HLO text")
     args, extra = common.parse_with_dotted(parser, argv)
     if args.iters < 1:
         parser.error(f"--iters must be at least 1, got {args.iters}")
+    if args.from_trace:
+        if not os.path.isfile(args.from_trace):
+            parser.error(f"--from_trace: no file {args.from_trace!r}")
+        summary = from_trace(args.from_trace, args.iters, args.hlo or None, args.top)
+        print(f"busy {summary['busy_ms']:.2f} ms, kernels {summary['device_ms']:.2f} ms "
+              f"({summary['kernels']:.0f}) an update\n\n{kinds_report(summary['kinds'])}\n\n"
+              f"{common.markdown_table(summary['phases'], COLUMNS)}", flush=True)
+        return [summary]
+    if not args.out:
+        parser.error("--out is required: the folder for the JSONL records")
     overrides = [tuple(e[2:].split("=", 1)) for e in extra]
     records = []
     for method in args.method.split(","):
         for size in (args.size.split(",") if args.size else [None]):
             record = measure(args.env, method, size, args.seeds, args.precision, args.iters,
-                             args.top, overrides)
+                             args.top, overrides, keep_in=args.out if args.keep_trace else None)
             common.append_record(record, common.results_path(args.out))
             records.append(record)
             print(report(record), flush=True)
