@@ -122,7 +122,7 @@ def kernel_leaves(events: list) -> list:
             if after is None or not contains(event, after)]
 
 
-# Kernel families by name, first match wins: what kind of work the device time is spent on,
+# Kernel families by name, first match wins: what kind of work the kernels spend their time on,
 # readable without the program's HLO (a saved trace alone).
 KERNEL_KINDS = (
     ("library_gemm", re.compile(r"^(nvjet|sm\d+_xmma|cutlass|ampere_|sm90_|gemm_kernel|"

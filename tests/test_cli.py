@@ -1,5 +1,6 @@
 """Command line: a debug smoke run of the real agent, resume/complete detection, bad input."""
 
+import json
 import os
 import pathlib
 import subprocess
@@ -184,6 +185,18 @@ def test_the_headline_command_runs_blind_cube_at_debug_size(tmp_path):
     videos = sorted(p.name for p in (logdir / "videos").iterdir())
     assert videos == [f"eval_target_{0:09d}.gif", f"eval_target_{steps:09d}.gif"]
     assert (logdir / "checkpoints" / str(steps)).is_dir()
+    # the trained policy scored again outside training, with a video of its first episode
+    video = tmp_path / "again.gif"
+    again = subprocess.run([sys.executable, "-m", "experiments.evaluate", str(logdir), "--json",
+                            f"--video={video}"], env=ENV, capture_output=True, text=True,
+                           timeout=900)
+    assert again.returncode == 0, again.stderr[-3000:]
+    outcome = json.loads(again.stdout.strip().splitlines()[-1])
+    for policy in ("target", "explore"):
+        own = next(s for s in scores if s["step"] == steps and s["policy"] == policy)
+        np.testing.assert_allclose(outcome["results"][policy]["score"][0],
+                                   own["episode_scores"], atol=1e-6)
+    assert video.stat().st_size > 0
 
 
 # Each newer MJX task through the same command: prefill, one chunk of scaffolder updates, the
