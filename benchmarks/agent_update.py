@@ -26,7 +26,8 @@ import numpy as np
 
 from benchmarks import common
 from envs_mjx import registry
-from experiments.settings import TASK_SETTINGS, UsageError, agent_config, apply_dotted
+from experiments.settings import (UsageError, agent_config, apply_dotted, has_task_settings,
+                                  task_settings)
 from scaffolder_jax.dreamer.agent import Agent
 from scaffolder_jax.dreamer.config import AgentConfig, apply_overrides, resolve_unroll
 
@@ -70,7 +71,7 @@ def compiled_update(env_name, method, size, seeds, precision, overrides=()):
     takes them (``("agent.rssm.unroll", "4")``). Returns (env, config, agent, update, (states,
     batch, keys, env_steps), compile_s): ``update(*args)`` runs one update of every seed."""
     env = registry.make(env_name)
-    config = agent_config(method, size, task=env_name if env_name in TASK_SETTINGS else None)
+    config = agent_config(method, size, task=env_name if has_task_settings(env_name) else None)
     config = apply_overrides(config, {"precision": precision})
     tree = _AgentTree(config)
     for key, text in overrides:
@@ -110,7 +111,7 @@ def measure(env_name, method, size, seeds, precision, iters, overrides=()):
         times.append(time.perf_counter() - begin)
     update_s = statistics.median(times)
 
-    num_envs = TASK_SETTINGS[env_name].num_envs if env_name in TASK_SETTINGS else 4
+    num_envs = task_settings(env_name).num_envs if has_task_settings(env_name) else 4
     obs = random_batch(env.obs_spec, env.action_spec, (seeds, num_envs), rng)["obs"]
     carry = jax.vmap(lambda _: agent.initial_carry(num_envs))(keys)
     first = jnp.ones((seeds, num_envs), bool)

@@ -19,6 +19,6 @@ def _import_mjx_quietly() -> None:
 
 _import_mjx_quietly()
 
-from envs_mjx.registry import list_envs, make  # noqa: E402
+from envs_mjx.registry import list_envs, make, register  # noqa: E402
 
-__all__ = ["list_envs", "make"]
+__all__ = ["list_envs", "make", "register"]

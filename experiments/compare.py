@@ -9,6 +9,8 @@ other, and streams its output prefixed with ``[M]``. Every other flag (``--confi
 ``--eval_every=5000``, ``--size=debug``, ``--run.eval_episodes=32``, ``--task.grid_size=5``, ...)
 is passed to each of those runs unchanged. ``DIR`` defaults to ``logs/compare/ENV``: the
 committed results under ``experiments/results/`` are written only when ``--out`` names them.
+``--import_module=MODULE[,MODULE]`` imports modules that register tasks (``envs_mjx.register``)
+here, before ``--env`` is checked, and is passed on to every run.
 
 Rerunning the same command resumes: each run continues from its newest checkpoint, and a run that
 has finished returns at once. A method whose run fails is reported and the others still run; the
@@ -396,9 +398,11 @@ Launcher = Callable[[str, list[str], dict[str, str]], Process]
 
 
 def child_command(env: str, method: str, seeds: str, logdir: pathlib.Path, steps: str | None,
-                  passthrough: list[str]) -> list[str]:
+                  passthrough: list[str], import_module: str = "") -> list[str]:
     command = [sys.executable, "-m", "experiments.run", f"--env={env}", f"--method={method}",
                f"--seeds={seeds}", f"--logdir={logdir}"]
+    if import_module:  # a registered task exists in the run's process only once imported there
+        command.append(f"{settings.IMPORT_FLAG}={import_module}")
     if steps is not None:
         command.append(f"--steps={steps}")
     return command + list(passthrough)
@@ -572,7 +576,7 @@ def _logdir_of(command: list[str]) -> str:
 
 
 def valid_envs() -> list[str]:
-    return [env for env in registry.list_envs() if env in settings.TASK_SETTINGS]
+    return [env for env in registry.list_envs() if settings.has_task_settings(env)]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -582,6 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
                      description=__doc__.split("\n\n")[0],
                      epilog="Other flags are passed to every experiments.run call.")
     parser.add_argument("--env", required=True, help=f"task ({', '.join(valid_envs())})")
+    parser.add_argument(settings.IMPORT_FLAG, default="", metavar="MODULE[,MODULE]",
+                        help="modules to import first (here and in every run), for the tasks "
+                             "they add with envs_mjx.register")
     parser.add_argument("--methods", default="",
                         help="comma-separated methods "
                              f"({', '.join(settings.ALL_METHODS)})")
@@ -616,6 +623,10 @@ def parse_methods(text: str) -> list[str]:
 
 
 def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
+    try:  # before the parser is built: its help and the --env check list registered tasks
+        settings.import_modules(settings.import_module_flag(argv))
+    except settings.UsageError as error:
+        raise UsageError(str(error)) from None
     args, passthrough = build_parser().parse_known_args(argv)
     if args.env not in valid_envs():
         raise UsageError(f"--env={args.env}: unknown env; valid envs: {', '.join(valid_envs())}")
@@ -666,7 +677,8 @@ def main(argv: list[str] | None = None, launch: Launcher = start_method) -> int:
     outcome = Outcome(codes={}, stopped=[], skipped=[])
     if not args.plot_only:
         jobs = [(method, child_command(args.env, method, args.seeds, runs_dir / method,
-                                       args.steps, passthrough)) for method in args.methods]
+                                       args.steps, passthrough, args.import_module))
+                for method in args.methods]
         schedule = Schedule(parallel=len(jobs) if args.concurrent else 1,
                             deadline=started + args.wall_budget if args.wall_budget else None,
                             grace_s=args.grace, summary_every_s=args.summary_every,

@@ -2,8 +2,9 @@
 it. The run command (``experiments.run``), the comparisons and the benchmarks all start here.
 
 The tree is frozen dataclasses (:class:`Experiment`): ``run`` (the runtime's ``RunConfig``),
-``agent`` (the method's config) and ``task`` (the env's own ``Config``). On top of the task's
-defaults (``settings.TASK_SETTINGS``), in order:
+``agent`` (the method's config) and ``task`` (the env's own ``Config``). ``--import_module``
+first imports the user's modules that register tasks (``envs_mjx.register``). On top of the
+task's defaults (``settings.task_settings``), in order:
 
 1. ``--configs=a,b``: named blocks (:data:`BLOCKS`, e.g. ``debug``), applied left to right;
 2. ``--<group>.<field>=<value>`` dotted overrides, e.g. ``--agent.actor_opt.lr=1e-4``,
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 from typing import Any
 
 from envs_mjx import registry
@@ -41,7 +43,7 @@ BLOCKS: dict[str, dict[str, Any]] = {
     # MJX tasks' default for a train ratio of 16).
     "wide": {"run.num_envs": 256},
     # The paper's data collection: 4 envs (noisy_monkey: 1).
-    "paper_envs": {"run.num_envs": lambda env: settings.TASK_SETTINGS[env].paper_num_envs},
+    "paper_envs": {"run.num_envs": lambda env: settings.task_settings(env).paper_num_envs},
 }
 
 
@@ -99,9 +101,9 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 
 def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experiment:
     """The experiment tree from parsed flags and the ``(key, text)`` dotted overrides."""
-    if args.env not in settings.TASK_SETTINGS:
+    if not settings.has_task_settings(args.env):
         raise UsageError(f"env {args.env!r} has no task settings in experiments/settings.py; "
-                         f"envs with settings: {', '.join(settings.TASK_SETTINGS)}")
+                         f"envs with settings: {', '.join(settings.tasks_with_settings())}")
     overrides: list[tuple[str, Any]] = []
     top = {"size": None, "method": "scaffolder"}
     for name in args.configs:
@@ -117,7 +119,7 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
             overrides += list(MODEL_FREE_BLOCKS.get(name, {}).items())
     overrides += dotted
     size = args.size or top["size"] or (ppo_config_lib.MODEL_FREE_SIZE if model_free else
-                                         settings.TASK_SETTINGS[args.env].size)
+                                         settings.task_settings(args.env).size)
     try:
         agent = (ppo_config_lib.make_ppo_config(method, size) if model_free else
                  settings.agent_config(method, size, task=args.env))
@@ -169,6 +171,9 @@ def run_settings_help() -> str:
     return "\n".join(lines)
 
 
+PROG = "python -m experiments.run"
+
+
 def build_parser() -> argparse.ArgumentParser:
     envs, methods = registry.list_envs(), list(settings.ALL_METHODS)
     sizes, blocks = list(SIZES), list(BLOCKS)
@@ -180,10 +185,15 @@ def build_parser() -> argparse.ArgumentParser:
               "fallbacks)"
               "\n\nrun settings (--run.<field>=V):\n" + run_settings_help())
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.run", description="Train one method on one task.",
+        prog=PROG, description="Train one method on one task.",
         epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", required=True, choices=envs, metavar="ENV",
-                        help="task id (listed below)")
+    # Checked in parse_args rather than by choices=: the error can then name --import_module.
+    parser.add_argument("--env", required=True, metavar="ENV",
+                        help="task id (listed below, with those the --import_module modules "
+                             "register)")
+    parser.add_argument(settings.IMPORT_FLAG, default="", metavar="MODULE[,MODULE]",
+                        help="modules to import first, for the tasks they add with "
+                             "envs_mjx.register (e.g. examples.my_task)")
     parser.add_argument("--method", choices=methods, metavar="METHOD",
                         help="method preset (default scaffolder)")
     parser.add_argument("--size", choices=sizes, metavar="SIZE",
@@ -210,9 +220,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def import_task_modules(argv: list[str]) -> None:
+    """Import the ``--import_module`` modules of ``argv``, so that the parser built next lists
+    and accepts the envs they register. One that fails exits 2 with one line naming it (its
+    traceback would bury the cause, which is the module's, not the flags')."""
+    try:
+        settings.import_modules(settings.import_module_flag(argv))
+    except UsageError as error:
+        print(f"{PROG}: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def parse_args(argv: list[str]) -> Experiment:
+    import_task_modules(argv)
     parser = build_parser()
     args, rest = parser.parse_known_args(argv)
+    if args.env not in registry.list_envs():
+        parser.error(f"argument --env: invalid choice: {args.env!r} (choose from "
+                     f"{', '.join(registry.list_envs())}; a task of your own needs "
+                     f"{settings.IMPORT_FLAG}=MODULE, the module that registers it)")
     args.configs = [c for c in args.configs.replace(" ", ",").split(",") if c]
     unknown_blocks = [c for c in args.configs if c not in BLOCKS]
     if unknown_blocks:

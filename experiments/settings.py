@@ -3,12 +3,15 @@ table (docs/algorithm.md §11) and the resolution of a task into its run and age
 
 The learners know no task names: ``scaffolder_jax.dreamer.config.make_agent_config`` takes the
 fields a task sets, ``runtime.config.RunConfig`` the run settings; this module fills both from
-``TASK_SETTINGS``.
+the task's settings (:func:`task_settings`: ``TASK_SETTINGS`` for the built-in tasks, the
+registration for a task added with ``envs_mjx.register``).
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import importlib
 import math
 import types
 import typing
@@ -16,6 +19,7 @@ from typing import Any
 
 import yaml
 
+from envs_mjx import registry
 from scaffolder_jax.dreamer.config import METHODS, AgentConfig, make_agent_config
 from scaffolder_jax.ppo.config import MODEL_FREE_BUDGET, MODEL_FREE_ENVS, MODEL_FREE_METHODS
 from scaffolder_jax.runtime.config import RunConfig
@@ -61,6 +65,10 @@ def mjx_task(size: str, train_ratio: int, budget: int, **settings) -> TaskSettin
     return TaskSettings(size, train_ratio, budget, num_envs=WIDE_ENVS[train_ratio], **settings)
 
 
+# The small pure-JAX tasks' settings, and those of a registered task that names none.
+SMALL_TASK = TaskSettings("xsmall", 512, 250_000, eval_every=10_000)
+DEFAULT_TASK_SETTINGS = SMALL_TASK
+
 TASK_SETTINGS: dict[str, TaskSettings] = {
     "blind_pick": mjx_task("small", 512, 500_000),
     "blind_locomotion": mjx_task("small", 512, 500_000),
@@ -72,15 +80,43 @@ TASK_SETTINGS: dict[str, TaskSettings] = {
     "occluded_pick_place": mjx_task("small", 512, 250_000),
     "visual_pen": mjx_task("large", 16, 1_000_000, replay_size=500_000, expl_until=500_000),
     "visual_cube": mjx_task("large", 16, 1_000_000, replay_size=500_000),
-    "blind_nav": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
-    "bumps_2d": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
-    "car_flag": TaskSettings("xsmall", 512, 250_000, eval_every=10_000),
+    "blind_nav": SMALL_TASK,
+    "bumps_2d": SMALL_TASK,
+    "car_flag": SMALL_TASK,
     # Probes (envs_mjx/tasks/probes.py): debug size, a short horizon (γ = 0.9) so that the
     # constant probe's value shows the discount, many evaluation episodes for success rates.
     **{name: TaskSettings("debug", 32, 5_000, horizon=10, eval_every=1_000, eval_episodes=64)
        for name in ("probe_constant", "probe_sign", "probe_cue", "probe_privileged_cue",
                     "probe_look")},
 }
+
+
+def tasks_with_settings() -> list[str]:
+    """Every task a run can train: the built-in table's and the registered ones."""
+    return [*TASK_SETTINGS, *(name for name in registry.list_envs()
+                              if registry.is_registered(name))]
+
+
+def has_task_settings(task: str) -> bool:
+    return task in TASK_SETTINGS or registry.is_registered(task)
+
+
+def task_settings(task: str) -> TaskSettings:
+    """The one lookup of a task's settings: the table's for a built-in task, the registration's
+    for one added with ``envs_mjx.register`` (:data:`DEFAULT_TASK_SETTINGS` where it gave
+    none). ValueError for a task with neither."""
+    if task in TASK_SETTINGS:
+        return TASK_SETTINGS[task]
+    if not registry.is_registered(task):
+        raise ValueError(f"unknown task {task!r}; valid tasks: "
+                         f"{', '.join(tasks_with_settings())}")
+    settings = registry.registered_settings(task)
+    if settings is None:
+        return DEFAULT_TASK_SETTINGS
+    if not isinstance(settings, TaskSettings):
+        raise ValueError(f"task {task!r} was registered with settings of type "
+                         f"{type(settings).__name__}; give an experiments.settings.TaskSettings")
+    return settings
 
 
 def task_settings_for(task: str | None, **overrides) -> TaskSettings | None:
@@ -90,9 +126,7 @@ def task_settings_for(task: str | None, **overrides) -> TaskSettings | None:
         if overrides:
             raise ValueError(f"task settings {sorted(overrides)} given without a task")
         return None
-    if task not in TASK_SETTINGS:
-        raise ValueError(f"unknown task {task!r}; valid tasks: {', '.join(TASK_SETTINGS)}")
-    settings = TASK_SETTINGS[task]
+    settings = task_settings(task)
     fields = {f.name for f in dataclasses.fields(settings)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
@@ -119,7 +153,7 @@ def agent_config(method: str, size: str | None = None, task: str | None = None,
 def run_config(task: str, model_free: bool = False) -> RunConfig:
     """The task's run settings; a model-free method runs the paper's 100M env steps over 128
     envs instead (evaluated every 1% of that budget; train_ratio and replay_size are unused)."""
-    settings = TASK_SETTINGS[task]
+    settings = task_settings(task)
     config = RunConfig(steps=settings.budget, num_envs=settings.num_envs,
                        train_ratio=float(settings.train_ratio), replay_size=settings.replay_size,
                        expl_until=settings.expl_until, eval_every=settings.eval_every,
@@ -235,3 +269,35 @@ def apply_dotted(tree, dotted: str, value):
     except ValueError as error:  # a config's own validation (e.g. unroll >= 1)
         raise UsageError(f"override --{dotted}: {error}") from None
     return value
+
+
+# --------------------------------------------------------------------------------------------
+# Modules that register tasks (``--import_module``): imported before ``--env`` is checked
+# --------------------------------------------------------------------------------------------
+
+IMPORT_FLAG = "--import_module"
+
+
+def import_module_flag(argv: list[str]) -> str:
+    """The ``--import_module`` value in ``argv`` ("" without one), read ahead of the full
+    parse: the modules must be imported before the parser lists and checks the envs."""
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False, exit_on_error=False)
+    parser.add_argument(IMPORT_FLAG, default="")
+    try:
+        return parser.parse_known_args(argv)[0].import_module
+    except argparse.ArgumentError:  # the flag without a value: the full parse says so
+        return ""
+
+
+def import_modules(text: str) -> tuple[str, ...]:
+    """Import each module of the comma list ``text`` (for the tasks it registers); returns
+    their names. A module that fails to import is one UsageError naming it and the error."""
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except Exception as error:  # anything the user's module raises, reported in one line
+            message = " ".join(str(error).split()) or "(no message)"
+            raise UsageError(f"{IMPORT_FLAG}={name}: importing {name} failed: "
+                             f"{type(error).__name__}: {message}") from None
+    return names
