@@ -90,3 +90,25 @@ def test_recorded_results_are_not_package_contents():
                                        exclude=find["find"].get("exclude", ()))
     assert "experiments" in packages and "scaffolder_jax.runtime" in packages
     assert not [p for p in packages if ".results" in p]
+
+
+def imported_packages(source: str) -> set[str]:
+    """The top-level packages a file imports, at module level or inside functions."""
+    found = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            found.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            found.add(node.module.split(".")[0])
+    return found
+
+
+def test_the_envs_are_the_lowest_layer():
+    """envs_mjx imports neither the learners nor the experiments (a registered task's training
+    settings pass through it untouched), and the learners never import the experiments."""
+    rules = {"envs_mjx": {"scaffolder_jax", "experiments", "benchmarks"},
+             "scaffolder_jax": {"experiments", "benchmarks"}}
+    found = [f"{path.relative_to(ROOT)} imports {', '.join(sorted(hit))}"
+             for package, above in rules.items() for path in python_files(package)
+             if (hit := imported_packages(path.read_text()) & above)]
+    assert not found, found
