@@ -7,6 +7,7 @@ import pathlib
 import subprocess
 import sys
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -69,7 +70,7 @@ def test_only_the_agent_is_read_from_the_checkpoint(trained):
     full = checkpoint_lib.Checkpointer(trained / "checkpoints").restore(
         seeds_lib.abstract_run_state(run.setup), STEPS)
     assert run.step == STEPS
-    jax.tree.map(np.testing.assert_array_equal, run.agent_states, full.agent)
+    chex.assert_trees_all_equal(run.agent_states, full.agent)
 
 
 def test_load_policy_acts_as_the_evaluation_does(trained):

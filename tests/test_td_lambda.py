@@ -9,6 +9,7 @@ compilation cache.
 import dataclasses
 import json
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -131,10 +132,10 @@ def test_the_probe_critic_changes_no_other_parameter(setup, experiment):
     for field in ("params", "slow", "opt"):
         other = without_probe(getattr(probed, field))
         assert set(other) == set(getattr(plain, field))
-        jax.tree.map(np.testing.assert_array_equal, other, getattr(plain, field))
-        jax.tree.map(np.testing.assert_array_equal, without_probe(getattr(probe_before, field)),
-                     getattr(before, field))
-    jax.tree.map(np.testing.assert_array_equal, probed.retnorm, plain.retnorm)
+        chex.assert_trees_all_equal(other, getattr(plain, field))
+        chex.assert_trees_all_equal(without_probe(getattr(probe_before, field)),
+                                    getattr(before, field))
+    chex.assert_trees_all_equal(probed.retnorm, plain.retnorm)
     for name, value in plain_metrics.items():
         np.testing.assert_array_equal(probed_metrics[name], value, err_msg=name)
     # the probe itself trained, with a slow copy, an optimiser and losses of its own

@@ -10,6 +10,7 @@ Debug size, CPU, small batches; each update is traced and compiled once, shared 
 
 import functools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,10 +33,8 @@ VECTOR_SPEC = ObsSpec.from_keys(obs=vector(3, "target"), flag=vector(2, "privile
 
 
 def assert_trees_close(got, want):
-    def close(path, g, w):
-        np.testing.assert_allclose(g, w, rtol=RTOL, atol=ATOL, err_msg=jax.tree_util.keystr(path))
-
-    jax.tree_util.tree_map_with_path(close, got, want)
+    """Same tree structure, every leaf within float tolerance (chex names the leaf that is not)."""
+    chex.assert_trees_all_close(got, want, rtol=RTOL, atol=ATOL)
 
 
 # --------------------------------------------------------------------------------------------
