@@ -9,17 +9,26 @@ defaults (``settings.TASK_SETTINGS``), in order:
 2. ``--<group>.<field>=<value>`` dotted overrides, e.g. ``--agent.actor_opt.lr=1e-4``,
    ``--run.num_envs=8``, ``--task.episode_length=50``, each parsed by its field's type;
 3. the plain flags ``--steps``, ``--eval_every``, ``--seeds``, ``--devices``.
+
+A dotted override may also be written ``--agent.actor_opt.lr 1e-4``; ``--config FILE.yaml``
+gives overrides and plain flags as one nested mapping, under those on the command line.
+Without ``--logdir`` a run's folder names the settings that differ from its defaults
+(:func:`default_logdir`), so that each variation is its own run.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
+import json
 import os
+import re
+import typing
 from typing import Any
 
 from envs_mjx import registry
-from experiments import settings
+from experiments import safe_yaml, settings
 from experiments.settings import UsageError, apply_dotted, parse_int
 from scaffolder_jax.dreamer import config as agent_config_lib
 from scaffolder_jax.ppo import config as ppo_config_lib
@@ -98,7 +107,24 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 
 
 def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experiment:
-    """The experiment tree from parsed flags and the ``(key, text)`` dotted overrides."""
+    """The experiment tree from parsed flags and the ``(key, text)`` dotted overrides; without
+    ``--logdir``, its logdir is :func:`default_logdir`'s."""
+    tree = _resolve_tree(args, dotted)
+    if args.logdir is not None:
+        return tree
+    defaults = _resolve_tree(choices_only(args), [])
+    changes = changed_settings(defaults, tree, getattr(args, "resume_with_changes", False))
+    return dataclasses.replace(tree, logdir=default_logdir(tree, args.configs, changes))
+
+
+def choices_only(args: argparse.Namespace) -> argparse.Namespace:
+    """``args`` with only the top-level choices (env, method, size, config blocks): what a
+    run's defaults depend on."""
+    return argparse.Namespace(**{**vars(args), "steps": None, "eval_every": None,
+                                 "seeds": None, "devices": None, "logdir": None})
+
+
+def _resolve_tree(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experiment:
     if args.env not in settings.TASK_SETTINGS:
         raise UsageError(f"env {args.env!r} has no task settings in experiments/settings.py; "
                          f"envs with settings: {', '.join(settings.TASK_SETTINGS)}")
@@ -159,6 +185,204 @@ def resolve(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Experime
     return tree
 
 
+# --------------------------------------------------------------------------------------------
+# Default logdirs: one per variation of a command
+# --------------------------------------------------------------------------------------------
+
+# Fields that may change between the original command and a resume of it (experiments/run.py
+# refuses a change of any other): since they continue a run, they name no other one.
+RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.save_every_steps", "run.eval_every",
+                     "run.video", "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
+                     "run.devices", "run.env_devices", "agent.budget", "logdir",
+                     # scan unrolling changes how an update compiles, not what it computes
+                     "agent.rssm.unroll", "agent.imag_unroll")
+
+GROUPS = ("run", "agent", "task")
+# A value in a folder name: no path separator, nothing a shell must quote, and no "=" (so that
+# "key=value,key=value" reads one way). Other values, or too many, are named by a hash.
+_NAME_VALUE = re.compile(r"[A-Za-z0-9._,+-]*")
+MAX_NAME_CHARS = 120
+
+
+def value_text(value) -> str:
+    """A setting's value as the command line writes it (``--run.seeds=0,3``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "none"
+    if isinstance(value, (tuple, list)):
+        return ",".join(value_text(item) for item in value)
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def leaf_fields(node, prefix: str):
+    """``(dotted key, field, type, value)`` of every setting in the dataclass ``node``, its
+    groups flattened (``agent.rssm.deter``)."""
+    hints = typing.get_type_hints(type(node))
+    for field in dataclasses.fields(node):
+        key, value = f"{prefix}{field.name}", getattr(node, field.name)
+        if dataclasses.is_dataclass(value):
+            yield from leaf_fields(value, f"{key}.")
+        else:
+            yield key, field, hints[field.name], value
+
+
+def settings_of(tree: Experiment) -> dict[str, Any]:
+    """Every ``run.*``, ``agent.*`` and ``task.*`` setting of ``tree`` by its dotted key."""
+    return {key: value for group in GROUPS
+            for key, _, _, value in leaf_fields(getattr(tree, group), f"{group}.")}
+
+
+def changed_settings(defaults: Experiment, tree: Experiment,
+                     resume_with_changes: bool = False) -> list[tuple[str, Any]]:
+    """The ``(key, value)`` settings of ``tree`` that differ from ``defaults``, sorted by key,
+    less those a resume may change: ``--steps`` extends a run instead of starting another, and
+    with ``--resume_with_changes`` so do the settings that flag lets change."""
+    from experiments import resume_changes  # imports the checkpoint library: only when needed
+
+    old, new = settings_of(defaults), settings_of(tree)
+    return [(key, value) for key, value in sorted(new.items())
+            if value != old.get(key) and key not in RESUMABLE_CHANGES
+            and not (resume_with_changes and resume_changes.sound_on_resume(key))]
+
+
+def default_logdir(tree: Experiment, configs: list[str], changes: list[tuple[str, Any]]) -> str:
+    """``logs/<env>/<method>-<size>``, then ``+<block>`` per ``--configs`` block and
+    ``,<key>=<value>`` per changed setting: the same command names the same folder (and so
+    resumes), a different setting another folder. Settings that make no short, plain name are
+    named by their count and a hash instead (``config.yaml`` holds every value)."""
+    name = f"logs/{tree.env}/{tree.method}-{tree.size}" + "".join(f"+{c}" for c in configs)
+    if not changes:
+        return name
+    text = ",".join(f"{key}={value_text(value)}" for key, value in changes)
+    if (len(text) > MAX_NAME_CHARS
+            or not all(_NAME_VALUE.fullmatch(value_text(value)) for _, value in changes)):
+        canonical = json.dumps([[key, value] for key, value in changes], default=str)
+        text = f"{len(changes)}-changes-{hashlib.sha256(canonical.encode()).hexdigest()[:10]}"
+    return f"{name},{text}"
+
+
+# --------------------------------------------------------------------------------------------
+# The command line's other forms: --key value, --config FILE.yaml, --help-all
+# --------------------------------------------------------------------------------------------
+
+# The plain flags a --config file may set (the others say how to run, not what).
+FILE_FLAGS = ("env", "method", "size", "configs", "seeds", "steps", "eval_every", "devices",
+              "logdir")
+HELP_ALL = "--help-all"
+HELP_ENV = "blind_cube"   # whose defaults --help-all shows without --env
+
+
+def join_values(argv: list[str]) -> list[str]:
+    """``argv`` with each ``--group.field value`` written ``--group.field=value``: argparse
+    knows no dotted key, so it would leave the value behind as a stray argument. A value may
+    start with "-" (``--agent.x -1``) but not with "--", which starts the next flag."""
+    joined, index = [], 0
+    while index < len(argv):
+        item = argv[index]
+        if item.startswith("--") and "=" not in item and "." in item:
+            if index + 1 == len(argv) or argv[index + 1].startswith("--"):
+                raise UsageError(f"{item} has no value; give {item}=V or {item} V")
+            item = f"{item}={argv[index + 1]}"
+            index += 1
+        joined.append(item)
+        index += 1
+    return joined
+
+
+def _dotted_items(mapping: dict, prefix: str):
+    for key, value in mapping.items():
+        if isinstance(value, dict):
+            yield from _dotted_items(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
+def _file_value_text(value) -> str:
+    # A list as a YAML flow list, which a tuple field and an untyped one (key selections) both
+    # parse as a list; the command line's "a,b" would be one string to an untyped field.
+    if isinstance(value, list):
+        return json.dumps(value, default=str)
+    return value_text(value)
+
+
+def config_file_argv(path: str) -> list[str]:
+    """The flags a ``--config`` YAML file stands for: ``agent: {actor_opt: {lr: 1.0e-4}}`` is
+    ``--agent.actor_opt.lr=0.0001``, ``steps: 50000`` is ``--steps=50000``."""
+    example = "e.g. 'agent: {actor_opt: {lr: 1.0e-4}}'"
+    try:
+        mapping = safe_yaml.load_mapping(path)
+    except safe_yaml.DamagedConfig as error:
+        # --config=debug once abbreviated --configs=debug
+        hint = f" (for the config block: --configs={path})" if path in BLOCKS else ""
+        raise UsageError(f"--config={path} {error}; a config file is a YAML mapping, "
+                         f"{example}{hint}") from None
+    valid = f"valid keys: {', '.join(GROUPS)} (each a mapping of its settings) and " \
+            f"{', '.join(FILE_FLAGS)}"
+    flags = []
+    for key, value in mapping.items():
+        if key in GROUPS:
+            if value is not None and not isinstance(value, dict):
+                raise UsageError(f"--config={path}: {key} is {value!r}, not a mapping of "
+                                 f"{key}.* settings; {example}")
+            flags += [f"--{dotted}={_file_value_text(item)}"
+                      for dotted, item in _dotted_items(value or {}, f"{key}.")]
+        elif key in FILE_FLAGS and not isinstance(value, dict):
+            flags.append(f"--{key}={value_text(value)}")
+        elif key in FILE_FLAGS:
+            raise UsageError(f"--config={path}: {key} is a mapping, not a value like --{key}'s")
+        else:
+            raise UsageError(f"--config={path}: unknown key {key!r}; {valid}")
+    return flags
+
+
+def expand_argv(argv: list[str]) -> list[str]:
+    """The command line as the parser reads it: dotted values joined (:func:`join_values`) and
+    each ``--config`` file's flags first, so that the command line's own win (argparse keeps
+    a flag's last value, and a later override replaces an earlier one)."""
+    argv = join_values(argv)
+    files, rest, index = [], [], 0
+    while index < len(argv):
+        item = argv[index]
+        if item == "--config":
+            if index + 1 == len(argv) or argv[index + 1].startswith("--"):
+                raise UsageError("--config has no file; give --config=FILE.yaml")
+            files.append(argv[index + 1])
+            index += 1
+        elif item.startswith("--config="):
+            files.append(item.split("=", 1)[1])
+        else:
+            rest.append(item)
+        index += 1
+    return [flag for path in files for flag in config_file_argv(path)] + rest
+
+
+def type_text(hint) -> str:
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+
+
+def help_all(tree: Experiment, configs: list[str], env_given: bool) -> str:
+    """Every ``run.*``, ``agent.*`` and ``task.*`` setting with its type and its default in
+    ``tree`` (the defaults of the command's top-level choices)."""
+    choices = f"--env={tree.env} --method={tree.method} --size={tree.size}" + (
+        f" --configs={','.join(configs)}" if configs else "")
+    lines = [
+        f"Every setting of python -m experiments.run, with its type and default for {choices}"
+        + ("" if env_given else f" (no --env given: {HELP_ENV}'s)") + ".",
+        "The defaults depend on --env, --method, --size and --configs: give those with "
+        f"{HELP_ALL} to see theirs.",
+        "Set one with --<key>=V or --<key> V, or in a --config FILE.yaml that nests the keys "
+        "(agent: {actor_opt: {lr: 1.0e-4}}) and may also set "
+        f"{', '.join(FILE_FLAGS)}; the command line wins over the file."]
+    for group in GROUPS:
+        lines += ["", f"{group} settings (--{group}.<field>):"]
+        for key, field, hint, value in leaf_fields(getattr(tree, group), f"{group}."):
+            meaning = field.metadata.get("help")
+            lines.append(f"  {key}: {type_text(hint)} = {value_text(value)}"
+                         + (f"  ({meaning})" if meaning else ""))
+    return "\n".join(lines)
+
+
 def run_settings_help() -> str:
     """One line per ``RunConfig`` field: name, fallback default, meaning and unit."""
     lines = []
@@ -178,7 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
               "(the agent's fields: the dataclasses in scaffolder_jax/dreamer/config.py; a "
               "task's: its Config; a run's defaults come from the task, the values below are the "
               "fallbacks)"
-              "\n\nrun settings (--run.<field>=V):\n" + run_settings_help())
+              "\n\nrun settings (--run.<field>=V):\n" + run_settings_help()
+              + f"\n\n{HELP_ALL} lists every run.*, agent.* and task.* setting with its type "
+                "and default.")
     parser = argparse.ArgumentParser(
         prog="python -m experiments.run", description="Train one method on one task.",
         epilog=epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -194,9 +420,16 @@ def build_parser() -> argparse.ArgumentParser:
                              "count must divide evenly over them)")
     parser.add_argument("--steps", type=count_flag, help="env-step budget (default: the task's)")
     parser.add_argument("--eval_every", type=count_flag, help="env steps between evaluations")
-    parser.add_argument("--logdir", help="output folder (default logs/<env>/<method>-<size>); "
+    parser.add_argument("--logdir", help="output folder (default logs/<env>/<method>-<size>, "
+                                         "then +<block> per config block and ,<key>=<value> "
+                                         "per setting that differs from the defaults); "
                                          "rerunning with the same one resumes")
     parser.add_argument("--configs", default="", help="comma-separated config blocks")
+    parser.add_argument("--config", metavar="FILE.yaml",
+                        help="settings from a YAML file: nested run/agent/task mappings and the "
+                             "plain flags (env, method, seeds, steps, ...); flags win over it")
+    parser.add_argument(HELP_ALL, action="store_true",
+                        help="list every run.*, agent.* and task.* setting and exit")
     parser.add_argument("--resume_with_changes", action="store_true",
                         help="resume even though some of these settings differ from the "
                              "run's: the learning rates (agent.*_opt.lr, agent.lr, "
@@ -210,13 +443,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_args(argv: list[str]) -> Experiment:
-    parser = build_parser()
-    args, rest = parser.parse_known_args(argv)
-    args.configs = [c for c in args.configs.replace(" ", ",").split(",") if c]
-    unknown_blocks = [c for c in args.configs if c not in BLOCKS]
+def config_blocks(parser: argparse.ArgumentParser, text: str) -> list[str]:
+    blocks = [c for c in text.replace(" ", ",").split(",") if c]
+    unknown_blocks = [c for c in blocks if c not in BLOCKS]
     if unknown_blocks:
         parser.error(f"unknown config block(s) {unknown_blocks}; valid: {', '.join(BLOCKS)}")
+    return blocks
+
+
+def print_help_all(parser: argparse.ArgumentParser, argv: list[str]):
+    """``--help-all``: print every setting and exit 0, as ``--help`` does."""
+    # --env is required; without one, the listing shows HELP_ENV's defaults
+    args, _ = parser.parse_known_args([f"--env={HELP_ENV}", *argv])
+    args.configs = config_blocks(parser, args.configs)
+    try:
+        tree = _resolve_tree(choices_only(args), [])
+    except UsageError as error:
+        parser.error(str(error))
+    env_given = any(item == "--env" or item.startswith("--env=") for item in argv)
+    print(help_all(tree, args.configs, env_given))
+    parser.exit(0)
+
+
+def parse_args(argv: list[str]) -> Experiment:
+    parser = build_parser()
+    try:
+        argv = expand_argv(argv)
+    except UsageError as error:
+        parser.error(str(error))
+    if HELP_ALL in argv:
+        print_help_all(parser, argv)
+    args, rest = parser.parse_known_args(argv)
+    args.configs = config_blocks(parser, args.configs)
     dotted = []
     for item in rest:
         if not item.startswith("--") or "=" not in item or "." not in item.split("=")[0]:

@@ -33,19 +33,13 @@ import sys
 import yaml
 
 from experiments import resume_changes
-from experiments.experiment import Experiment, build, build_parser, parse_args
+from experiments.experiment import (RESUMABLE_CHANGES, Experiment, build, build_parser,
+                                    expand_argv, join_values, parse_args)
 from experiments.settings import UsageError
 from scaffolder_jax import logdir_lock
 from scaffolder_jax.checks import INT32_MAX
 from scaffolder_jax.ppo.config import MODEL_FREE_METHODS
 from scaffolder_jax.runtime import checkpoint as checkpoint_lib
-
-# Fields that may change between the original command and a resume of it.
-RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.save_every_steps", "run.eval_every",
-                     "run.video", "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
-                     "run.devices", "run.env_devices", "agent.budget", "logdir",
-                     # scan unrolling changes how an update compiles, not what it computes
-                     "agent.rssm.unroll", "agent.imag_unroll")
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,7 +224,7 @@ def prepare(experiment: Experiment, argv: list[str]):
 
     from scaffolder_jax.runtime import distributed
 
-    flags = build_parser().parse_known_args(argv)[0]
+    flags = build_parser().parse_known_args(expand_argv(argv))[0]
     cache = compile_cache_dir(flags.compile_cache, os.environ,
                               jax.config.jax_compilation_cache_dir)
     if cache is not None:
@@ -269,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     distributed.initialize()  # several hosts: join them before anything touches a device
     argv = sys.argv[1:] if argv is None else argv
     experiment = parse_args(argv)
+    argv = join_values(argv)  # so that the advice after a divergence can drop a dotted flag
     try:
         return _prepare_and_train(experiment, argv)
     finally:

@@ -182,8 +182,16 @@ def parse_typed(text: str, hint):
             raise ValueError(f"{text!r} is not one of {list(args)}")
         return next(a for a in args if str(a) == text)
     if origin is tuple or hint is tuple:
-        items = [item.strip() for item in text.split(",") if item.strip()]
         element = args[0] if args else None
+        if text.strip().startswith("["):  # a YAML list, as a --config file's list is passed
+            try:
+                items = yaml.safe_load(text)
+            except yaml.YAMLError:
+                items = None
+            if not isinstance(items, list):
+                raise ValueError(f"{text!r} is not a list")
+            return tuple(parse_typed(str(item), element) if element else item for item in items)
+        items = [item.strip() for item in text.split(",") if item.strip()]
         return tuple(parse_typed(item, element) if element else yaml.safe_load(item)
                      for item in items)
     if hint is bool:
