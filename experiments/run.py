@@ -29,10 +29,11 @@ import dataclasses
 import os
 import pathlib
 import sys
+import time
 
 import yaml
 
-from experiments import resume_changes
+from experiments import console, resume_changes
 from experiments.experiment import (RESUMABLE_CHANGES, Experiment, build, build_parser,
                                     expand_argv, join_values, parse_args)
 from experiments.settings import UsageError
@@ -271,27 +272,52 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _prepare_and_train(experiment: Experiment, argv: list[str]) -> int:
+    started = time.monotonic()
     setup = prepare(experiment, argv)
     if setup is None:
         return 2
+    import jax
+
+    from scaffolder_jax.runtime import host_loop
+    from scaffolder_jax.runtime.logger import Logger
+
+    logdir = pathlib.Path(experiment.logdir)
+    logger = Logger(host_loop.process_logdir(logdir), setup.run.seeds)
+    try:
+        for line in console.start_banner(experiment.env, experiment.method, experiment.size,
+                                         logdir, setup.run, setup.schedule.num_envs,
+                                         jax.devices()):
+            logger.print(line)
+        code, outcome = _train(experiment, setup, logger, argv)
+        if outcome is not None:
+            for line in console.end_summary(logger.logdir, time.monotonic() - started, outcome):
+                logger.print(line)
+        return code
+    finally:
+        logger.close()
+
+
+def _train(experiment: Experiment, setup, logger, argv: list[str]) -> tuple[int, str | None]:
+    """Train; (the exit code, how the run ended for the summary, None after an error)."""
     from scaffolder_jax.runtime import host_loop
     from scaffolder_jax.runtime.signals import RunStopped
 
+    logdir = pathlib.Path(experiment.logdir)
     try:
-        host_loop.train(setup, pathlib.Path(experiment.logdir))
+        final_state = host_loop.train(setup, logdir, logger=logger)
     except RunStopped as stopped:   # already reported by the loop's logger
-        return stopped.exit_code
+        return stopped.exit_code, f"stopped at env step {stopped.step:,}, resumable"
     except (checkpoint_lib.CheckpointError, MemoryError) as error:  # the message says what
         print(f"error: {error}", file=sys.stderr)
-        return 2
+        return 2, None
     except FloatingPointError as error:   # the loop's non-finite guard: a reason, not a bug
-        steps = checkpoint_lib.finished_steps(pathlib.Path(experiment.logdir) / "checkpoints")
+        steps = checkpoint_lib.finished_steps(logdir / "checkpoints")
         changes = resume_changes.nonfinite_changes(
             experiment.agent, experiment.method in MODEL_FREE_METHODS)
         advice = resume_changes.nonfinite_advice(argv, changes, steps[-1] if steps else None)
         print(f"error: {error} {advice}", file=sys.stderr)
-        return 1
-    return 0
+        return 1, None
+    return 0, "finished" if final_state is not None else "nothing to train"
 
 
 if __name__ == "__main__":

@@ -53,6 +53,11 @@ def test_debug_run_writes_config_metrics_scores_and_checkpoint(smoke):
     assert len(scores[0]["episode_scores"]) == 2
     assert (logdir / "checkpoints" / str(STEPS)).is_dir()
     assert "env steps/s" in result.stdout and "compile seconds" in result.stdout
+    # the banner before training, a line per checkpoint, the summary after
+    out = result.stdout
+    assert "dreamerv3 on blind_nav, size debug, seed 0" in out and f"logdir {logdir}" in out
+    assert f"checkpoint at env step {STEPS} written in" in out
+    assert "finished after" in out and f"last eval at step {STEPS:,}" in out
 
 
 def test_rerunning_the_same_command_finds_the_run_complete(smoke):
@@ -60,7 +65,7 @@ def test_rerunning_the_same_command_finds_the_run_complete(smoke):
     assert first.returncode == 0
     again = run_cli(*args)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "already complete" in again.stdout
+    assert "already complete" in again.stdout and "nothing to train after" in again.stdout
 
 
 def test_resuming_with_a_different_config_is_refused(smoke, capsys):

@@ -4,6 +4,7 @@ and checkpoints between them; no host sync happens inside a chunk.
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import time
 from typing import Callable
@@ -24,7 +25,7 @@ from scaffolder_jax.runtime.compilation import (
 )
 from scaffolder_jax.runtime.config import POLICIES, RunConfig, RunState, Setup
 from scaffolder_jax.runtime.evaluation import run_evaluation
-from scaffolder_jax.runtime.logger import Logger, progress_line
+from scaffolder_jax.runtime.logger import Logger, eta_seconds, losses_line, progress_line
 from scaffolder_jax.runtime.seeds import abstract_run_state, init_run_state
 from scaffolder_jax.runtime.signals import RunStopped, StopRequest, handle_stop_signals
 
@@ -97,6 +98,46 @@ def checkpoint_due(run: RunConfig, step: int, saved_step: int | None, saved_at: 
     return by_time or by_steps
 
 
+LOSSES_EVERY = 5   # chunks between two console lines of the main losses (the first chunk has one)
+
+
+@dataclasses.dataclass
+class Pace:
+    """The wall clock of this process's training, for the progress lines: ``started`` when
+    ``train`` began (the compile included), and the step and time of the first timed chunk,
+    from which the ETA takes its pace."""
+
+    started: float
+    first_step: int | None = None
+    first_at: float | None = None
+    chunks: int = 0
+
+    def begin(self, step: int) -> None:
+        if self.first_step is None:
+            self.first_step, self.first_at = step, time.monotonic()
+
+    def times(self, step: int, budget: int) -> tuple[float, float | None]:
+        """(seconds since ``train`` began, seconds left at the pace so far)."""
+        now = time.monotonic()
+        return now - self.started, eta_seconds(step, budget, self.first_step, now - self.first_at)
+
+
+def save_checkpoint(checkpointer: Checkpointer, step: int, state: RunState, logger) -> None:
+    """Write the checkpoint at ``step`` and say so: where it went and how long it took."""
+    began = time.monotonic()
+    checkpointer.save(step, state)
+    logger.print(f"checkpoint at env step {step:,} written in {time.monotonic() - began:.1f} s: "
+                 f"{shown_path(checkpointer.directory / str(step))}")
+
+
+def shown_path(path: pathlib.Path) -> str:
+    """``path`` relative to the working directory where it lies below it, else absolute."""
+    try:
+        return str(path.relative_to(pathlib.Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
 def _restore_or_init(setup: Setup, checkpointer, abstract_state, logger,
                      init=None) -> RunState:
     """The newest readable checkpoint with the logs cut back to its step, or a new run state
@@ -135,13 +176,16 @@ def _await_compiled(setup: Setup, compiled: Compiled, state: RunState, logger) -
 
 
 def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: int,
-                 logger) -> tuple[RunState, dict]:
-    """One chunk of ``num_iters`` iterations, then its metrics and a progress line. The rates
+                 logger, pace: Pace) -> tuple[RunState, dict]:
+    """One chunk of ``num_iters`` iterations, then its metrics, a progress line and, every
+    ``LOSSES_EVERY`` chunks, a line of the main losses. The rates
     time the chunk alone: the executable is fetched and the input state is ready before the
     clock starts, so neither a compile nor earlier device work is counted."""
     schedule = setup.schedule
     chunk = compiled.chunk
-    before = host_counters(state)["nonfinite"]   # also waits for the state to be computed
+    counters = host_counters(state)   # also waits for the state to be computed
+    before = counters["nonfinite"]
+    pace.begin(int(counters["env_steps"][0]))
     start = time.perf_counter()
     state, outputs = chunk(state, np.int32(num_iters))
     counters = host_counters(state)  # waits for the chunk
@@ -150,10 +194,15 @@ def _train_chunk(setup: Setup, compiled: Compiled, state: RunState, num_iters: i
     env_rate = num_iters * schedule.steps_per_iter * schedule.num_envs / seconds
     update_rate = num_iters * schedule.updates_per_iter / seconds
     rates = {"perf/env_steps_per_s": env_rate, "perf/updates_per_s": update_rate}
-    logger.write_metrics(step, [{**r, **rates} for r in chunk_records(outputs, counters)])
+    records = chunk_records(outputs, counters)
+    logger.write_metrics(step, [{**r, **rates} for r in records])
+    elapsed, eta = pace.times(step, setup.run.steps)
     logger.print(progress_line(step, setup.run.steps, int(counters["updates"][0]), env_rate,
                                update_rate, len(setup.run.seeds),
-                               {"nonfinite": int(counters["nonfinite"].sum())}))
+                               {"nonfinite": int(counters["nonfinite"].sum())}, elapsed, eta))
+    if pace.chunks % LOSSES_EVERY == 0 and (line := losses_line(records)) is not None:
+        logger.print(line)
+    pace.chunks += 1
     check_nonfinite(counters, setup.run, logger, before)
     return state, counters
 
@@ -187,6 +236,7 @@ def train(setup: Setup, logdir, logger=None,
     its logs and raises :class:`RunStopped`.
     """
     run = setup.run
+    pace = Pace(started=time.monotonic())
     logdir = pathlib.Path(logdir)
     checkpointer = Checkpointer(logdir / "checkpoints", record=run_record(logdir))
     latest = checkpointer.latest_step()
@@ -199,7 +249,8 @@ def train(setup: Setup, logdir, logger=None,
     request = stop or StopRequest(logger.stream)
     try:
         with handle_stop_signals(request):
-            return _train_until(setup, logdir, checkpointer, logger, after_evaluation, request)
+            return _train_until(setup, logdir, checkpointer, logger, after_evaluation, request,
+                                pace)
     finally:
         logger.flush()
         if own_logger:
@@ -208,7 +259,7 @@ def train(setup: Setup, logdir, logger=None,
 
 
 def _train_until(setup: Setup, logdir: pathlib.Path, checkpointer, logger, after_evaluation,
-                 request: StopRequest) -> RunState:
+                 request: StopRequest, pace: Pace) -> RunState:
     """``train``'s body: compile, restore or initialise, then chunks until the budget."""
     run = setup.run
     compiled, state = _prepare(setup, checkpointer, logger)
@@ -231,23 +282,23 @@ def _train_until(setup: Setup, logdir: pathlib.Path, checkpointer, logger, after
     while step < run.steps:
         if request.requested:
             if saved_step != step:
-                checkpointer.save(step, state)
+                save_checkpoint(checkpointer, step, state, logger)
             stopped = RunStopped(request.signum, step, logdir)
             logger.print(str(stopped))
             raise stopped
         num_iters = min(setup.schedule.iters_per_chunk, iterations_until(setup, step, next_eval),
                         iterations_until(setup, step, run.steps))
-        state, counters = _train_chunk(setup, compiled, state, num_iters, logger)
+        state, counters = _train_chunk(setup, compiled, state, num_iters, logger, pace)
         step = int(counters["env_steps"][0])
         if step >= next_eval:
             evaluate(state, step)
             evaluated_at, next_eval = step, (step // run.eval_every + 1) * run.eval_every
         if step < run.steps and checkpoint_due(run, step, saved_step, saved_at,
                                                time.monotonic()):
-            checkpointer.save(step, state)
+            save_checkpoint(checkpointer, step, state, logger)
             saved_step, saved_at = step, time.monotonic()
     if evaluated_at != step:
         evaluate(state, step)
     if checkpointer.latest_step() != step:
-        checkpointer.save(step, state)
+        save_checkpoint(checkpointer, step, state, logger)
     return state

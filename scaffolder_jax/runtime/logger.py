@@ -25,6 +25,7 @@ import pathlib
 import shutil
 import statistics
 import sys
+import threading
 import time
 import uuid
 
@@ -96,6 +97,9 @@ def standard_error(values) -> float:
 
 def read_jsonl(path: str | pathlib.Path) -> list[dict]:
     return [json.loads(line) for line in pathlib.Path(path).read_text().splitlines() if line]
+
+
+_CONSOLE_LOCK = threading.Lock()   # one for every logger: they share the console
 
 
 class Logger:
@@ -220,8 +224,13 @@ class Logger:
     # -- console --------------------------------------------------------------------------
 
     def print(self, message: str) -> None:
-        stamp = time.strftime("%H:%M:%S")
-        print(f"[{stamp}] {message}", file=self.stream or sys.stdout, flush=True)
+        """One whole line per message: the compile threads report while the main thread
+        prints, and ``print()`` writes a message and its newline separately."""
+        line = f"[{time.strftime('%H:%M:%S')}] {message}\n"
+        stream = self.stream or sys.stdout
+        with _CONSOLE_LOCK:
+            stream.write(line)
+            stream.flush()
 
     def flush(self) -> None:
         for writer in self._writers.values():
@@ -233,14 +242,59 @@ class Logger:
         self._writers = {}
 
 
+def clock(seconds: float) -> str:
+    """``0:04:07``: hours, minutes and seconds of a duration."""
+    whole = max(int(round(seconds)), 0)
+    return f"{whole // 3600}:{whole % 3600 // 60:02d}:{whole % 60:02d}"
+
+
+def eta_seconds(step: int, budget: int, first_step: int, seconds_since_first: float) -> float | None:
+    """Seconds to the budget at the pace of the env steps since ``first_step`` (evaluations
+    and checkpoints included, so it is the wall-clock pace); None before any step is timed."""
+    done = step - first_step
+    if done <= 0 or seconds_since_first <= 0:
+        return None
+    return max(budget - step, 0) * seconds_since_first / done
+
+
 def progress_line(step: int, budget: int, updates: int, env_rate: float, update_rate: float,
-                  num_seeds: int = 1, extra: dict | None = None) -> str:
+                  num_seeds: int = 1, extra: dict | None = None, elapsed: float | None = None,
+                  eta: float | None = None) -> str:
     """``step 12,000/250,000 (4.8%) | updates 5,000 per seed | 1,234 env steps/s per seed
-    (4,936 total) | 456.0 updates/s per seed``: every seed steps and updates in lockstep, so a
-    seed's rate times the seed count is the run's."""
+    (4,936 total) | 456.0 updates/s per seed | elapsed 0:03:10 | ETA 1:02:55``: every seed
+    steps and updates in lockstep, so a seed's rate times the seed count is the run's."""
     parts = [f"step {step:,}/{budget:,} ({100.0 * step / max(budget, 1):.1f}%)",
              f"updates {updates:,} per seed", f"{env_rate:,.0f} env steps/s per seed"
              + (f" ({env_rate * num_seeds:,.0f} total)" if num_seeds > 1 else ""),
              f"{update_rate:,.1f} updates/s per seed"]
     parts += [f"{key} {value}" for key, value in (extra or {}).items()]
+    if elapsed is not None:
+        parts.append(f"elapsed {clock(elapsed)}")
+    if eta is not None:
+        parts.append(f"ETA {clock(eta)}")
     return " | ".join(parts)
+
+
+# the losses a console line shows, where the method logs them: the world model's total, each
+# actor's and critic's (Dreamer family, the o+ side's as full_*), PPO's and the adaptation's
+MAIN_LOSSES = ("loss/model", "loss/actor", "loss/critic", "loss/full_actor", "loss/full_critic",
+               "loss/bc", "ppo/policy_loss", "ppo/value_loss", "ppo/entropy", "adapt/loss")
+TRAIN_SCORES = ("train/target/score", "train/explore/score")
+
+
+def losses_line(per_seed: list[dict]) -> str | None:
+    """``losses (mean over seeds): model 1.234 | actor -0.012 | ... | train target score
+    0.310``: the main losses of a chunk's records, and the scores of the training episodes
+    that ended in it; None where the records hold none of them."""
+    parts = []
+    for key in MAIN_LOSSES + TRAIN_SCORES:
+        values = [float(r[key]) for r in per_seed if key in r]
+        values = [v for v in values if math.isfinite(v)] or values
+        if not values:
+            continue
+        name = key.split("/", 1)[1] if key.startswith(("loss/", "ppo/")) else key
+        name = name.replace("train/", "train ").replace("/", " ")
+        parts.append(f"{name} {np.mean(values):.4g}")
+    if not parts:
+        return None
+    return "losses (mean over seeds): " + " | ".join(parts)
