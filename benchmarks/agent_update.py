@@ -29,7 +29,7 @@ from envs_mjx import registry
 from experiments.settings import (UsageError, agent_config, apply_dotted, has_task_settings,
                                   task_settings)
 from scaffolder_jax.dreamer.agent import Agent
-from scaffolder_jax.dreamer.config import AgentConfig, apply_overrides, resolve_unroll
+from scaffolder_jax.dreamer.config import AgentConfig, resolve_unroll
 
 COLUMNS = ["env", "method", "size", "seeds", "precision", "compile_s", "update_ms",
            "updates_per_s", "act_ms", "peak_mem_gb"]
@@ -72,8 +72,7 @@ def compiled_update(env_name, method, size, seeds, precision, overrides=()):
     batch, keys, env_steps), compile_s): ``update(*args)`` runs one update of every seed."""
     env = registry.make(env_name)
     config = agent_config(method, size, task=env_name if has_task_settings(env_name) else None)
-    config = apply_overrides(config, {"precision": precision})
-    tree = _AgentTree(config)
+    tree = apply_dotted(_AgentTree(config), "agent.precision", precision)
     for key, text in overrides:
         if not key.startswith("agent."):
             raise UsageError(f"override --{key}: only agent.* fields change an update")

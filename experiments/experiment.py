@@ -31,7 +31,8 @@ from typing import Any
 
 from envs_mjx import registry
 from experiments import safe_yaml, settings
-from experiments.settings import UsageError, apply_dotted, parse_int
+from experiments.settings import UsageError, apply_dotted
+from scaffolder_jax.overrides import parse_int
 from scaffolder_jax.dreamer import config as agent_config_lib
 from scaffolder_jax.ppo import config as ppo_config_lib
 from scaffolder_jax.runtime.config import RunConfig

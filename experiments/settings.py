@@ -12,15 +12,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
-import math
-import types
-import typing
-from typing import Any
 
-import yaml
 
 from envs_mjx import registry
 from scaffolder_jax.dreamer.config import METHODS, AgentConfig, make_agent_config
+from scaffolder_jax.overrides import parse_typed, replace_dotted
 from scaffolder_jax.ppo.config import MODEL_FREE_BUDGET, MODEL_FREE_ENVS, MODEL_FREE_METHODS
 from scaffolder_jax.runtime.config import RunConfig
 
@@ -175,108 +171,17 @@ class UsageError(Exception):
     """Bad command-line input; reported with exit code 2."""
 
 
-def parse_bool(text: str) -> bool:
-    lowered = text.strip().lower()
-    if lowered in ("1", "true", "yes", "on"):
-        return True
-    if lowered in ("0", "false", "no", "off"):
-        return False
-    raise ValueError(f"{text!r} is not a bool (use true/false)")
 
-
-def parse_int(text: str) -> int:
-    try:
-        return int(text.replace("_", ""))
-    except ValueError:
-        pass
-    try:
-        value = float(text)            # accept 1e6
-    except ValueError:
-        value = math.nan
-    if not value.is_integer():
-        raise ValueError(f"{text!r} is not an integer")
-    return int(value)
-
-
-def parse_typed(text: str, hint):
-    """Parse ``text`` as a value of type ``hint`` (a resolved annotation)."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if type(None) in args and text.strip().lower() in ("none", "null"):
-            return None
-        errors = []
-        for option in (a for a in args if a is not type(None)):
-            try:
-                return parse_typed(text, option)
-            except (ValueError, TypeError) as error:
-                errors.append(str(error))
-        raise ValueError(f"{text!r} matches none of {hint}: {'; '.join(errors)}")
-    if origin is typing.Literal:
-        if text not in [str(a) for a in args]:
-            raise ValueError(f"{text!r} is not one of {list(args)}")
-        return next(a for a in args if str(a) == text)
-    if origin is tuple or hint is tuple:
-        element = args[0] if args else None
-        if text.strip().startswith("["):  # a YAML list, as a --config file's list is passed
-            try:
-                items = yaml.safe_load(text)
-            except yaml.YAMLError:
-                items = None
-            if not isinstance(items, list):
-                raise ValueError(f"{text!r} is not a list")
-            return tuple(parse_typed(str(item), element) if element else item for item in items)
-        items = [item.strip() for item in text.split(",") if item.strip()]
-        return tuple(parse_typed(item, element) if element else yaml.safe_load(item)
-                     for item in items)
-    if hint is bool:
-        return parse_bool(text)
-    if hint is int:
-        return parse_int(text)
-    if hint is float:
-        return float(text)
-    if hint is str:
-        return text
-    if hint is Any or hint is None:
-        # Untyped fields (e.g. key selections "target"/"full" or a list of keys): YAML.
-        return yaml.safe_load(text) if isinstance(text, str) else text
-    raise TypeError(f"cannot parse a value of type {hint}")
-
-
-def _field_hints(node) -> dict:
-    return typing.get_type_hints(type(node))
 
 
 def apply_dotted(tree, dotted: str, value):
-    """``tree`` with the field at ``dotted`` (e.g. ``agent.actor_opt.lr``) replaced. A string
-    value is parsed by the field's type; other values are used as they are."""
-    path = dotted.split(".")
-    node, nodes = tree, []
-    for depth, name in enumerate(path):
-        if not dataclasses.is_dataclass(node):
-            where = ".".join(path[:depth])
-            raise UsageError(f"override --{dotted}: {where} is a value, not a group of fields")
-        names = [f.name for f in dataclasses.fields(node)]
-        if name not in names:
-            where = ".".join(path[:depth]) or "the top level"
-            raise UsageError(f"override --{dotted}: unknown field {name!r} in {where}; valid "
-                             f"fields: {', '.join(names)}")
-        nodes.append(node)
-        node = getattr(node, name)
-    if dataclasses.is_dataclass(node):
-        names = ", ".join(f.name for f in dataclasses.fields(node))
-        raise UsageError(f"override --{dotted}: a group of fields, set one of: {names}")
-    if isinstance(value, str):
-        hint = _field_hints(nodes[-1])[path[-1]]
-        try:
-            value = parse_typed(value, hint)
-        except (ValueError, TypeError) as error:
-            raise UsageError(f"override --{dotted}={value}: {error}") from None
+    """``tree`` with the field at ``dotted`` (e.g. ``agent.actor_opt.lr``) replaced: the one
+    override parser (``scaffolder_jax.overrides``), its errors as command-line input errors. A
+    string value is parsed by the field's type; other values are used as they are."""
     try:
-        for parent, name in zip(reversed(nodes), reversed(path)):
-            value = dataclasses.replace(parent, **{name: value})
-    except ValueError as error:  # a config's own validation (e.g. unroll >= 1)
-        raise UsageError(f"override --{dotted}: {error}") from None
-    return value
+        return replace_dotted(tree, dotted, value, parse=parse_typed, label=f"--{dotted}")
+    except ValueError as error:
+        raise UsageError(str(error)) from None
 
 
 # --------------------------------------------------------------------------------------------

@@ -40,7 +40,7 @@ import numpy as np
 
 from experiments import run as run_cli
 from experiments import experiment as experiment_lib
-from experiments import settings
+from scaffolder_jax import overrides
 from experiments.summarize import read_jsonl
 
 FILE = "td_lambda.jsonl"
@@ -55,7 +55,7 @@ METHOD = "scaffolder"
 
 def integer(text: str) -> int:
     """An integer as experiments.run reads one (1000, 1_000, 1e3)."""
-    return settings.parse_typed(text, int)
+    return overrides.parse_typed(text, int)
 
 
 def build_parser() -> argparse.ArgumentParser:

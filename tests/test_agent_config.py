@@ -114,7 +114,7 @@ def test_unknown_names_are_clear_errors():
         agent_config("scaffolder", task="car_flag", horizn=3)
     with pytest.raises(ValueError, match="needs a size"):
         make_agent_config("scaffolder")
-    with pytest.raises(ValueError, match="no field 'detr'.*deter"):
+    with pytest.raises(ValueError, match="unknown field 'detr' in rssm; valid fields: .*deter"):
         apply_overrides(make_agent_config("scaffolder", "debug"), {"rssm.detr": 3})
 
 

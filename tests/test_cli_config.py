@@ -228,7 +228,7 @@ def test_a_variation_beside_a_run_starts_its_own_and_the_same_command_resumes(
         tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     trained = []
-    monkeypatch.setattr(host_loop, "train", lambda setup, logdir: trained.append(str(logdir)))
+    monkeypatch.setattr(host_loop, "train", lambda setup, logdir, **_: trained.append(str(logdir)))
     original = tmp_path / parse(NAV).logdir
     _fake_checkpointed_run(original, NAV)
     variation = [*NAV, "--agent.actor_opt.lr", "1e-3", "--compile_cache=none"]

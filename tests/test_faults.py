@@ -84,7 +84,7 @@ def test_a_killed_holder_leaves_no_stale_lock(lock_holder):
 
 def test_the_command_releases_its_lock_when_it_returns(tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(host_loop, "train", lambda setup, logdir: calls.append(logdir))
+    monkeypatch.setattr(host_loop, "train", lambda setup, logdir, **_: calls.append(logdir))
     logdir = tmp_path / "run"
     for _ in range(2):   # the same process twice in a row: its own lock does not refuse it
         assert cli.main([*NAV, f"--logdir={logdir}"]) == 0
@@ -153,7 +153,7 @@ def test_a_learning_rate_changes_on_resume_only_on_request_and_is_recorded(tmp_p
     assert "--resume_with_changes" in line and "agent.actor_opt.lr" in line
     trained = []
     assert _main([*changed, "--resume_with_changes"], monkeypatch,
-                 lambda setup, logdir: trained.append(setup)) == 0
+                 lambda setup, logdir, **_: trained.append(setup)) == 0
     assert trained[0].agent.config.actor_opt.lr == 1e-5
     entry, = [json.loads(line) for line in
               (logdir / "resume_changes.jsonl").read_text().splitlines()]
@@ -182,7 +182,7 @@ def test_the_nonfinite_guards_advice_is_a_command_that_runs(checkpointed, tmp_pa
     if checkpointed:
         _fake_checkpointed_run(logdir, argv[:-1])
 
-    def diverge(setup, logdir):
+    def diverge(setup, logdir, **_):
         (logdir / "metrics.jsonl").write_text('{"step": 78, "seed": 0, "loss/x": "nan"}\n')
         raise FloatingPointError("seed(s) [0]: 10 consecutive non-finite updates; stopping.")
 
@@ -195,7 +195,7 @@ def test_the_nonfinite_guards_advice_is_a_command_that_runs(checkpointed, tmp_pa
     assert "--resume_with_changes" in command and "--agent.precision=float32" in command
     assert "--agent.precision=bfloat16" not in command
     trained = []
-    assert _main(command[3:], monkeypatch, lambda setup, logdir: trained.append(setup)) == 0
+    assert _main(command[3:], monkeypatch, lambda setup, logdir, **_: trained.append(setup)) == 0
     assert trained[0].agent.config.precision == "float32"
 
 
@@ -381,7 +381,7 @@ def test_the_command_reports_a_failed_checkpoint_write_in_one_line(tmp_path, cap
                                                                   monkeypatch):
     from scaffolder_jax.runtime import checkpoint as checkpoint_lib
 
-    def disk_full(setup, logdir):
+    def disk_full(setup, logdir, **_):
         raise checkpoint_lib.CheckpointError("could not write the checkpoint at env step 78 "
                                              "(OSError: No space left on device); ...")
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from scaffolder_jax.overrides import replace_dotted
 from scaffolder_jax.sizes import SIZES
 from scaffolder_jax.checks import (
     AT_LEAST_1,
@@ -432,22 +433,12 @@ def make_agent_config(method: str, size: str | None = None, **fields) -> AgentCo
 
 
 def apply_overrides(config, overrides: dict[str, Any]):
-    """Replace dotted fields: ``{"rssm.deter": 64, "method.bc_weight": 0.1}``."""
+    """Replace dotted fields with typed values: ``{"rssm.deter": 64, "method.bc_weight":
+    0.1}`` (``scaffolder_jax.overrides``, the parser the command line uses too), then check the
+    method's switches together."""
     for dotted, value in overrides.items():
-        config = _replace_dotted(config, dotted.split("."), value, dotted)
+        config = replace_dotted(config, dotted, value)
     if isinstance(config, AgentConfig):
         validate_method(config.method)
         validate_td_probe(config)
     return config
-
-
-def _replace_dotted(node, path: list[str], value, dotted: str):
-    if not dataclasses.is_dataclass(node):
-        raise ValueError(f"override {dotted!r}: {type(node).__name__} has no fields")
-    names = [f.name for f in dataclasses.fields(node)]
-    if path[0] not in names:
-        raise ValueError(f"override {dotted!r}: no field {path[0]!r} in "
-                         f"{type(node).__name__}; valid: {names}")
-    if len(path) > 1:
-        value = _replace_dotted(getattr(node, path[0]), path[1:], value, dotted)
-    return dataclasses.replace(node, **{path[0]: value})
