@@ -195,7 +195,7 @@ def _resolve_tree(args: argparse.Namespace, dotted: list[tuple[str, str]]) -> Ex
 # refuses a change of any other): since they continue a run, they name no other one.
 RESUMABLE_CHANGES = ("run.steps", "run.save_every", "run.save_every_steps", "run.eval_every",
                      "run.video", "run.video_fps", "run.max_nonfinite_streak", "run.memory_fraction",
-                     "run.devices", "run.env_devices", "agent.budget", "logdir",
+                     "run.devices", "run.env_devices", "run.wandb", "agent.budget", "logdir",
                      # scan unrolling changes how an update compiles, not what it computes
                      "agent.rssm.unroll", "agent.imag_unroll")
 
@@ -391,6 +391,7 @@ def run_settings_help() -> str:
     for field in dataclasses.fields(RunConfig):
         default = field.default
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else f"{default}"
+        shown = shown if shown else "''"
         lines.append(f"  {field.name} (default {shown}): {field.metadata.get('help', '')}")
     return "\n".join(lines)
 

@@ -28,6 +28,7 @@ if __name__ == "__main__":  # first, before the imports below: a Ctrl-C in them 
 import dataclasses
 import os
 import pathlib
+import shlex
 import sys
 
 import yaml
@@ -40,6 +41,7 @@ from scaffolder_jax import logdir_lock
 from scaffolder_jax.checks import INT32_MAX
 from scaffolder_jax.ppo.config import MODEL_FREE_METHODS
 from scaffolder_jax.runtime import checkpoint as checkpoint_lib
+from scaffolder_jax.runtime import tracking
 
 
 # --------------------------------------------------------------------------------------------
@@ -215,9 +217,10 @@ def compile_cache_dir(flag: str | None, environ, already_set: str | None) -> pat
     return pathlib.Path(flag if flag else pathlib.Path(root) / "xla").expanduser()
 
 
-def prepare(experiment: Experiment, argv: list[str]):
+def prepare(experiment: Experiment, argv: list[str], command: str | None = None):
     """Everything before training: the compilation cache (``--compile_cache`` in ``argv``), the
-    resume check, the setup, ``<logdir>/config.yaml``. Returns the setup, or None after
+    resume check, the setup, ``<logdir>/config.yaml`` and a line of ``launches.jsonl`` (the
+    ``command``, by default this one's with ``argv``). Returns the setup, or None after
     printing the error where the input is bad (exit code 2). Other commands that train the one
     way (experiments/td_lambda.py) start here too."""
     import jax
@@ -237,9 +240,11 @@ def prepare(experiment: Experiment, argv: list[str]):
             # held until the process ends (main releases it earlier): the resume check, the
             # config.yaml below and every log line are this process's alone
             logdir_lock.acquire(logdir)
+            tracking.require_wandb(experiment.run.wandb)
         changes = check_resume_config(logdir, experiment, flags.resume_with_changes)
         setup = build(experiment)
-    except (UsageError, distributed.DeviceLayoutError, logdir_lock.LogdirLocked) as error:
+    except (UsageError, distributed.DeviceLayoutError, logdir_lock.LogdirLocked,
+            tracking.TrackerUnavailable) as error:
         print(f"error: {error}", file=sys.stderr)
         return None
     if changes and distributed.is_main_process():
@@ -251,6 +256,9 @@ def prepare(experiment: Experiment, argv: list[str]):
         written = logdir / f"config.yaml.{os.getpid()}.tmp"
         written.write_text(yaml.safe_dump(to_plain(experiment), sort_keys=False))
         written.replace(logdir / "config.yaml")
+        steps = checkpoint_lib.finished_steps(logdir / "checkpoints")
+        tracking.record_launch(logdir, command or shlex.join(["python", "-m", "experiments.run",
+                                                              *argv]), steps[-1] if steps else None)
     return setup
 
 

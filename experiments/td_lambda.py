@@ -276,9 +276,11 @@ def main(argv: list[str] | None = None) -> int:
     distributed.initialize()  # several hosts: join them before anything touches a device
     argv = sys.argv[1:] if argv is None else argv
     experiment, options, run_argv = parse_args(argv)
-    setup = run_cli.prepare(experiment, run_argv)
+    setup = run_cli.prepare(experiment, run_argv,
+                            shlex.join(["python", "-m", "experiments.td_lambda", *argv]))
     if setup is None:
         return 2
+    from scaffolder_jax.runtime import tracking
     from scaffolder_jax.runtime.checkpoint import Checkpointer
     from scaffolder_jax.runtime.host_loop import process_logdir, train
     from scaffolder_jax.runtime.logger import Logger
@@ -288,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     checkpointer = Checkpointer(logdir / "checkpoints")
     resume_step = checkpointer.latest_step()
     checkpointer.close()
-    logger = Logger(process_logdir(logdir), setup.run.seeds)
+    logger = Logger(process_logdir(logdir), setup.run.seeds,
+                    tracker=tracking.make_tracker(setup.run.wandb, logdir))
     if distributed.is_main_process():
         out.mkdir(parents=True, exist_ok=True)
         dropped = drop_recomputed(out / FILE, resume_step)

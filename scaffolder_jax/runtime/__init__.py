@@ -15,7 +15,9 @@ method, one concern a module:
   between chunks (no host sync inside a chunk);
 - ``signals``: stopping at a chunk boundary on SIGINT or SIGTERM;
 - ``checkpoint``, ``logger``, ``distributed``: orbax checkpoints with exact resume, metrics and
-  videos, meshes and multi-host runs.
+  videos, meshes and multi-host runs;
+- ``tracking``: where a run came from (``launches.jsonl``), TensorBoard text and GIFs, and the
+  optional Weights & Biases sink the logger feeds.
 
 The DreamerV3 presets bring their programs from ``scaffolder_jax.dreamer.programs``, the model-free
 baselines from ``scaffolder_jax.ppo.programs``.

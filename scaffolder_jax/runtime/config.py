@@ -87,6 +87,8 @@ class RunConfig:
     memory_fraction: float = _setting(0.9, "share of device memory the run may plan to use")
     devices: int = _setting(0, "devices to spread the seeds over (0: all visible)")
     env_devices: int = _setting(1, "devices each seed's envs and replay are split over")
+    wandb: str = _setting("", "Weights & Biases project to log to as well ('': off; needs "
+                              "pip install -e .[wandb])")
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
         check_ranges(self, {

@@ -11,7 +11,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from scaffolder_jax.runtime import distributed
+from scaffolder_jax.runtime import distributed, tracking
 from scaffolder_jax.runtime.checkpoint import Checkpointer
 from scaffolder_jax.runtime.chunk import host_counters
 from scaffolder_jax.runtime.compilation import (
@@ -195,7 +195,8 @@ def train(setup: Setup, logdir, logger=None,
             f"the run in {logdir} is already complete ({latest:,} env steps)")
         checkpointer.close()
         return None
-    own_logger, logger = logger is None, logger or Logger(process_logdir(logdir), run.seeds)
+    own_logger, logger = logger is None, logger or Logger(
+        process_logdir(logdir), run.seeds, tracker=tracking.make_tracker(run.wandb, logdir))
     request = stop or StopRequest(logger.stream)
     try:
         with handle_stop_signals(request):
@@ -221,6 +222,8 @@ def _train_until(setup: Setup, logdir: pathlib.Path, checkpointer, logger, after
 
     counters = host_counters(state)
     step = evaluated_at = int(counters["env_steps"][0])
+    if distributed.is_main_process():   # the config and the launch, at the step it starts from
+        logger.write_start(step, run_record(logdir), tracking.last_launch(logdir))
     if step == 0 and run.eval_initial:
         evaluate(state, step)
     if compiled.prefill is not None and counters["prefill_steps"][0] == 0:

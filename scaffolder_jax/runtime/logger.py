@@ -6,7 +6,14 @@ Files under the logdir:
   "score", "return", "length", "episode_scores": [...]}`` (the mean over the eval episodes is
   computed here explicitly, docs/algorithm.md §5.5).
 - ``tb/seed_<k>/`` and ``tb/mean/``: TensorBoard events per seed and averaged over seeds.
-- ``videos/<policy>_<step>.gif``: evaluation videos (GIF: needs only Pillow).
+- ``videos/<policy>_<step>.gif``: evaluation videos (GIF: needs only Pillow), also in
+  TensorBoard's images dashboard (``eval/<policy>``, animated).
+- ``launches.jsonl``: one line per start or resume: the command, the git commit, jax, devices
+  and time (``scaffolder_jax/runtime/tracking.py``); TensorBoard gets it and config.yaml as text
+  (``run/launch``, ``run/config``) at the step the run starts from. Never cut back.
+- ``wandb_id`` (and ``wandb/``, wandb's own files, unless ``WANDB_DIR`` says otherwise): the
+  Weights & Biases run a resume continues, with ``--run.wandb=PROJECT``. The Logger feeds the
+  tracker the same means over seeds as the ``mean`` writer, the scores and the videos.
 
 On resume the jsonl files are cut back to the checkpoint's step (a line a kill left half
 written goes too) and later videos are deleted, so that steps recomputed after the restore are
@@ -30,6 +37,8 @@ import uuid
 
 import imageio
 import numpy as np
+
+from scaffolder_jax.runtime import tracking
 
 
 def _jsonable(value):
@@ -94,13 +103,20 @@ def standard_error(values) -> float:
     return statistics.stdev(values) / math.sqrt(len(values))
 
 
+def seed_means(per_seed: list[dict]) -> dict[str, float]:
+    """Each key's mean over the seeds that report it (an episode statistic is missing for a
+    seed none of whose episodes ended in the chunk): what the ``mean`` writer logs."""
+    keys = dict.fromkeys(key for values in per_seed for key in values)
+    return {key: float(np.mean([float(v[key]) for v in per_seed if key in v])) for key in keys}
+
+
 def read_jsonl(path: str | pathlib.Path) -> list[dict]:
     return [json.loads(line) for line in pathlib.Path(path).read_text().splitlines() if line]
 
 
 class Logger:
     def __init__(self, logdir: str | pathlib.Path, seeds: tuple[int, ...],
-                 tensorboard: bool = True, stream=None):
+                 tensorboard: bool = True, stream=None, tracker=None):
         self.logdir = pathlib.Path(logdir)
         self.logdir.mkdir(parents=True, exist_ok=True)
         self.seeds = tuple(seeds)
@@ -109,6 +125,8 @@ class Logger:
         self._writers = {}
         self._purge_from: int | None = None
         self.nonfinite_scalars = 0   # left out of TensorBoard (see _add_scalar)
+        self.tracker = tracker       # tracking.WandbSink or None: fed what TensorBoard's mean gets
+        self._start_texts: list[tuple[str, str, int]] = []   # written when the writers open
 
     def _open_writers(self, purge_from: int | None = None) -> dict:
         """One SummaryWriter per seed and one for the mean. ``purge_from``: TensorBoard hides
@@ -121,8 +139,11 @@ class Logger:
         if purge_from is not None:
             suffix += f".resumed_at_{purge_from}"
         names = [f"seed_{s}" for s in self.seeds] + ["mean"]
-        return {n: SummaryWriter(str(self.logdir / "tb" / n), purge_step=purge_from,
-                                 filename_suffix=suffix) for n in names}
+        writers = {n: SummaryWriter(str(self.logdir / "tb" / n), purge_step=purge_from,
+                                    filename_suffix=suffix) for n in names}
+        for tag, text, step in self._start_texts:   # after the purge marker: kept visible
+            writers["mean"].add_text(tag, text, step)
+        return writers
 
     # -- resume ---------------------------------------------------------------------------
 
@@ -170,9 +191,7 @@ class Logger:
         for seed, values in zip(self.seeds, per_seed):
             for key, value in values.items():
                 self._add_scalar(f"seed_{seed}", prefix + key, float(value), step)
-        keys = dict.fromkeys(key for values in per_seed for key in values)
-        for key in keys:  # the mean over the seeds that report the key this time
-            mean = float(np.mean([float(v[key]) for v in per_seed if key in v]))
+        for key, mean in seed_means(per_seed).items():
             self._add_scalar("mean", prefix + key, mean, step)
 
     def _add_scalar(self, writer: str, tag: str, value: float, step: int) -> None:
@@ -192,6 +211,7 @@ class Logger:
         self._append("metrics.jsonl", [{"step": step, "seed": seed, **values}
                                        for seed, values in zip(self.seeds, per_seed)])
         self._scalars(step, per_seed)
+        self._track(step, per_seed)
         self.flush()  # a chunk's events on disk: a kill loses nothing already logged
 
     def write_scores(self, step: int, policy: str, per_seed: list[dict]) -> None:
@@ -205,6 +225,7 @@ class Logger:
         self._append("scores.jsonl", records)
         prefix = "eval_episode/" if policy == "target" else f"{policy}_eval_episode/"
         self._scalars(step, means, prefix)
+        self._track(step, means, prefix)
 
     def write_video(self, name: str, step: int, frames: np.ndarray, fps: int = 20) -> str:
         """``frames``: (T, H, W, 3) uint8. Returns the file written."""
@@ -215,7 +236,33 @@ class Logger:
         path = self.logdir / "videos" / f"{name}_{step:09d}.gif"
         path.parent.mkdir(parents=True, exist_ok=True)
         imageio.mimsave(path, list(frames), duration=1000.0 / fps, loop=0)
+        if self.tensorboard:   # the same GIF, animated in TensorBoard's images dashboard
+            if not self._writers:
+                self._writers = self._open_writers(self._purge_from)
+            summary = tracking.gif_summary(f"eval/{name}", path.read_bytes(), *frames.shape[1:3])
+            self._writers["mean"].file_writer.add_summary(summary, step)
+            self._writers["mean"].flush()
+        if self.tracker is not None:
+            self.tracker.log_video(f"eval/{name}", step, path)
         return str(path)
+
+    # -- tracking -------------------------------------------------------------------------
+
+    def write_start(self, step: int, config_text: str | None, launch: dict | None) -> None:
+        """The run's config.yaml text and its launch's provenance at the step it starts (or
+        resumes) from: TensorBoard text on the mean writer (once the writers open, after any
+        purge marker) and the tracker's start. Called once the logs are cut back or cleared."""
+        texts = tracking.start_texts(config_text, launch)
+        self._start_texts = [(tag, text, step) for tag, text in texts.items()]
+        if self._writers:
+            for tag, text in texts.items():
+                self._writers["mean"].add_text(tag, text, step)
+        if self.tracker is not None:
+            self.tracker.start(step, config_text, launch, report=self.print)
+
+    def _track(self, step: int, per_seed: list[dict], prefix: str = "") -> None:
+        if self.tracker is not None:
+            self.tracker.log(step, {prefix + k: v for k, v in seed_means(per_seed).items()})
 
     # -- console --------------------------------------------------------------------------
 
@@ -231,6 +278,8 @@ class Logger:
         for writer in self._writers.values():
             writer.close()
         self._writers = {}
+        if self.tracker is not None:
+            self.tracker.finish()
 
 
 def progress_line(step: int, budget: int, updates: int, env_rate: float, update_rate: float,
