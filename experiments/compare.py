@@ -51,8 +51,8 @@ import numpy as np
 import scipy.stats
 
 from envs_mjx import registry
-from experiments import safe_yaml, settings
-from experiments.summarize import episodes_by_step, read_jsonl, scores_by_step
+from . import safe_yaml, settings
+from .summarize import episodes_by_step, read_jsonl, scores_by_step
 from scaffolder_jax.runtime.logger import standard_error
 
 LOW, HIGH = "dreamerv3", "dreamerv3_privileged"  # the normalisation's 0 and 1
@@ -399,7 +399,7 @@ Launcher = Callable[[str, list[str], dict[str, str]], Process]
 
 def child_command(env: str, method: str, seeds: str, logdir: pathlib.Path, steps: str | None,
                   passthrough: list[str], import_module: str = "") -> list[str]:
-    command = [sys.executable, "-m", "experiments.run", f"--env={env}", f"--method={method}",
+    command = [sys.executable, "-m", f"{__package__}.run", f"--env={env}", f"--method={method}",
                f"--seeds={seeds}", f"--logdir={logdir}"]
     if import_module:  # a registered task exists in the run's process only once imported there
         command.append(f"{settings.IMPORT_FLAG}={import_module}")
@@ -582,9 +582,9 @@ def valid_envs() -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     # No abbreviations: a passthrough flag such as --step or --method must not be taken for one
     # of ours.
-    parser = _Parser(prog="python -m experiments.compare", allow_abbrev=False,
+    parser = _Parser(prog=f"python -m {__package__}.compare", allow_abbrev=False,
                      description=__doc__.split("\n\n")[0],
-                     epilog="Other flags are passed to every experiments.run call.")
+                     epilog=f"Other flags are passed to every {__package__}.run call.")
     parser.add_argument("--env", required=True, help=f"task ({', '.join(valid_envs())})")
     parser.add_argument(settings.IMPORT_FLAG, default="", metavar="MODULE[,MODULE]",
                         help="modules to import first (here and in every run), for the tasks "
@@ -660,7 +660,7 @@ def main(argv: list[str] | None = None, launch: Launcher = start_method) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     runs_dir = args.out / "runs"
-    command = shlex.join(["python", "-m", "experiments.compare", *argv])
+    command = shlex.join(["python", "-m", f"{__package__}.compare", *argv])
 
     def summarise_runs(final: bool) -> list[Run]:
         runs = read_runs(runs_dir)
@@ -685,7 +685,7 @@ def main(argv: list[str] | None = None, launch: Launcher = start_method) -> int:
                             write_summary=lambda: summarise_runs(final=False))
         outcome = run_methods(jobs, schedule, launch)
         if outcome.usage_error is not None:
-            print(f"error: experiments.run rejected the arguments for {outcome.usage_error} "
+            print(f"error: {__package__}.run rejected the arguments for {outcome.usage_error} "
                   f"(exit code 2; its message is above)", file=sys.stderr)
             return 2
     failed = [(method, code) for method, code in outcome.codes.items()

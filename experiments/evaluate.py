@@ -15,7 +15,7 @@ as a GIF where the task renders. Bad input exits with code 2 and one message.
 from __future__ import annotations
 
 if __name__ == "__main__":  # first, before the imports below: a Ctrl-C in them exits quietly
-    from experiments import quiet_interrupt
+    from . import quiet_interrupt
     quiet_interrupt.install()
 
 import argparse
@@ -27,8 +27,8 @@ import imageio.v2 as imageio
 import jax
 import numpy as np
 
-from experiments.policy import POLICIES, load_run
-from experiments.settings import UsageError
+from .policy import POLICIES, load_run
+from .settings import UsageError
 from scaffolder_jax.runtime import evaluation
 
 
@@ -95,7 +95,7 @@ def report(logdir: str, outcome: dict, policies: tuple[str, ...]) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m experiments.evaluate",
+    parser = argparse.ArgumentParser(prog=f"python -m {__package__}.evaluate",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("logdir", help="a run's folder (holds config.yaml and checkpoints/)")
     parser.add_argument("--episodes", type=int, default=None,

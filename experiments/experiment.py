@@ -30,8 +30,8 @@ import typing
 from typing import Any
 
 from envs_mjx import registry
-from experiments import safe_yaml, settings
-from experiments.settings import UsageError, apply_dotted, parse_int
+from . import safe_yaml, settings
+from .settings import UsageError, apply_dotted, parse_int
 from scaffolder_jax.dreamer import config as agent_config_lib
 from scaffolder_jax.ppo import config as ppo_config_lib
 from scaffolder_jax.runtime.config import RunConfig
@@ -240,7 +240,7 @@ def changed_settings(defaults: Experiment, tree: Experiment,
     """The ``(key, value)`` settings of ``tree`` that differ from ``defaults``, sorted by key,
     less those a resume may change: ``--steps`` extends a run instead of starting another, and
     with ``--resume_with_changes`` so do the settings that flag lets change."""
-    from experiments import resume_changes  # imports the checkpoint library: only when needed
+    from . import resume_changes  # imports the checkpoint library: only when needed
 
     old, new = settings_of(defaults), settings_of(tree)
     return [(key, value) for key, value in sorted(new.items())
@@ -369,7 +369,7 @@ def help_all(tree: Experiment, configs: list[str], env_given: bool) -> str:
     choices = f"--env={tree.env} --method={tree.method} --size={tree.size}" + (
         f" --configs={','.join(configs)}" if configs else "")
     lines = [
-        f"Every setting of python -m experiments.run, with its type and default for {choices}"
+        f"Every setting of {PROG}, with its type and default for {choices}"
         + ("" if env_given else f" (no --env given: {HELP_ENV}'s)") + ".",
         "The defaults depend on --env, --method, --size and --configs: give those with "
         f"{HELP_ALL} to see theirs.",
@@ -395,7 +395,7 @@ def run_settings_help() -> str:
     return "\n".join(lines)
 
 
-PROG = "python -m experiments.run"
+PROG = f"python -m {__package__}.run"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from experiments import resume_changes, safe_yaml
-from experiments.experiment import Experiment, build, resolve
-from experiments.settings import UsageError
+from . import resume_changes, safe_yaml
+from .experiment import Experiment, build, resolve
+from .settings import UsageError
 from scaffolder_jax.runtime import checkpoint as checkpoint_lib
 from scaffolder_jax.runtime import seeds as seeds_lib
 

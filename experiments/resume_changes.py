@@ -20,7 +20,7 @@ import pathlib
 import re
 import time
 
-from experiments import safe_yaml
+from . import safe_yaml
 from scaffolder_jax.runtime import checkpoint as checkpoint_lib
 
 CHANGES_LOG = "resume_changes.jsonl"
@@ -101,7 +101,7 @@ def nonfinite_changes(agent, model_free: bool) -> dict[str, str]:
 def nonfinite_advice(argv: list[str], changes: dict[str, str], checkpoint_step: int | None
                      ) -> str:
     """What to run after the non-finite guard stopped a run: the exact command."""
-    command = " ".join(["python -m experiments.run", *_without_keys(argv, set(changes)), FLAG,
+    command = " ".join([f"python -m {__package__}.run", *_without_keys(argv, set(changes)), FLAG,
                         *(f"--{key}={value}" for key, value in changes.items())])
     if checkpoint_step is None:
         return (f"No checkpoint yet, so the run starts over with other settings: {command} "

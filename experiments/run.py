@@ -22,7 +22,7 @@ multi-host environment variables set (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PRO
 from __future__ import annotations
 
 if __name__ == "__main__":  # first, before the imports below: a Ctrl-C in them exits quietly
-    from experiments import quiet_interrupt
+    from . import quiet_interrupt
     quiet_interrupt.install()
 
 import dataclasses
@@ -32,10 +32,10 @@ import sys
 
 import yaml
 
-from experiments import resume_changes
-from experiments.experiment import (RESUMABLE_CHANGES, Experiment, build, build_parser,
-                                    expand_argv, join_values, parse_args)
-from experiments.settings import UsageError
+from . import resume_changes
+from .experiment import (RESUMABLE_CHANGES, Experiment, build, build_parser, expand_argv,
+                         join_values, parse_args)
+from .settings import UsageError
 from scaffolder_jax import logdir_lock
 from scaffolder_jax.checks import INT32_MAX
 from scaffolder_jax.ppo.config import MODEL_FREE_METHODS

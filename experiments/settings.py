@@ -115,7 +115,8 @@ def task_settings(task: str) -> TaskSettings:
         return DEFAULT_TASK_SETTINGS
     if not isinstance(settings, TaskSettings):
         raise ValueError(f"task {task!r} was registered with settings of type "
-                         f"{type(settings).__name__}; give an experiments.settings.TaskSettings")
+                         f"{type(settings).__name__} (of {type(settings).__module__}); give a "
+                         f"{__name__}.TaskSettings")
     return settings
 
 

@@ -26,7 +26,7 @@ import pathlib
 import statistics
 import sys
 
-from experiments import safe_yaml
+from . import safe_yaml
 from scaffolder_jax.runtime.logger import standard_error
 
 
@@ -187,7 +187,7 @@ def summarize(logdirs: list[pathlib.Path], policy: str = "target") -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.summarize",
+    parser = argparse.ArgumentParser(prog=f"python -m {__package__}.summarize",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("logdirs", nargs="+", type=pathlib.Path)
     parser.add_argument("--policy", default="target", choices=("target", "explore"))

@@ -25,7 +25,7 @@ analysis lines above that step are dropped first, since training recomputes them
 from __future__ import annotations
 
 if __name__ == "__main__":  # first, before the imports below: a Ctrl-C in them exits quietly
-    from experiments import quiet_interrupt
+    from . import quiet_interrupt
     quiet_interrupt.install()
 
 import argparse
@@ -38,10 +38,10 @@ import sys
 
 import numpy as np
 
-from experiments import run as run_cli
-from experiments import experiment as experiment_lib
-from experiments import settings
-from experiments.summarize import read_jsonl
+from . import run as run_cli
+from . import experiment as experiment_lib
+from . import settings
+from .summarize import read_jsonl
 
 FILE = "td_lambda.jsonl"
 FIELDS = ("transitions", "mae_scaffolded", "mae_target", "advantage", "mc_return")
@@ -60,10 +60,10 @@ def integer(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m experiments.td_lambda",
+        prog=f"python -m {__package__}.td_lambda",
         description="Train Scaffolder and measure, at every evaluation point, how close its "
                     "λ-return and the target λ-return come to π⁻'s Monte-Carlo return.",
-        epilog="Every other flag is experiments.run's (python -m experiments.run --help): "
+        epilog=f"Every other flag is {__package__}.run's (python -m {__package__}.run --help): "
                "--env, --configs, --seeds, --steps, --logdir, dotted overrides, ...")
     parser.add_argument("--every", type=integer,
                         help="env steps between analysis points (default: the task's "
@@ -299,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         train(setup, logdir, logger, after_evaluation=hook)
         if distributed.is_main_process():
-            command = shlex.join(["python", "-m", "experiments.td_lambda", *argv])
+            command = shlex.join(["python", "-m", f"{__package__}.td_lambda", *argv])
             write_outputs(out, f"{experiment.env}, {experiment.size}", command)
             logger.print(f"td(λ): wrote {out / FILE}, {out / 'td_lambda.png'} and "
                          f"{out / 'td_lambda.md'}")
