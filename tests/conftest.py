@@ -9,7 +9,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                " --xla_backend_optimization_level=0").strip()
-_CACHE = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"
+_ROOT = pathlib.Path(__file__).resolve().parent.parent
+# The tests' subprocesses run `python -m experiments.run` and the like, which the checkout's
+# root provides (an install has no top-level `experiments`): on their path wherever pytest runs.
+os.environ["PYTHONPATH"] = os.pathsep.join(
+    [str(_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
+_CACHE = _ROOT / ".jax_cache"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 
 import jax  # noqa: E402

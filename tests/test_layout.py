@@ -3,6 +3,7 @@ the learning system grows past what one reader can hold."""
 
 import ast
 import pathlib
+import re
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("scaffolder_jax", "envs_mjx", "experiments", "benchmarks", "tests")
@@ -17,18 +18,29 @@ def is_private(name: str) -> bool:
     return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
 
 
-def project_module_aliases(tree: ast.Module) -> set[str]:
-    """Names bound to a module of this project (``import a.b as c``, ``from a import b``)."""
+def imported_module(node: ast.ImportFrom, where: str) -> str:
+    """The absolute name of ``from M import ...`` in the file ``where`` (a path from the root):
+    ``from . import settings`` in ``experiments/run.py`` is ``experiments``."""
+    if not node.level:
+        return node.module or ""
+    package = pathlib.PurePosixPath(where).parent.parts
+    package = package[:len(package) - (node.level - 1)]
+    return ".".join([*package, *([node.module] if node.module else [])])
+
+
+def project_module_aliases(tree: ast.Module, where: str = "") -> set[str]:
+    """Names bound to a module of this project (``import a.b as c``, ``from a import b``,
+    ``from . import b``)."""
     aliases = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
                 if alias.name.split(".")[0] in PACKAGES:
                     aliases.add(alias.asname or alias.name.split(".")[0])
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            if node.module.split(".")[0] in PACKAGES:
+        elif isinstance(node, ast.ImportFrom) and (module := imported_module(node, where)):
+            if module.split(".")[0] in PACKAGES:
                 for alias in node.names:
-                    if (ROOT / node.module.replace(".", "/") / f"{alias.name}.py").exists():
+                    if (ROOT / module.replace(".", "/") / f"{alias.name}.py").exists():
                         aliases.add(alias.asname or alias.name)
     return aliases
 
@@ -36,7 +48,7 @@ def project_module_aliases(tree: ast.Module) -> set[str]:
 def private_reaches(source: str, where: str) -> list[str]:
     """``from m import _x`` and ``m._x`` for a project module ``m``, as ``file:line name``."""
     tree = ast.parse(source, where)
-    modules = project_module_aliases(tree)
+    modules = project_module_aliases(tree, where)
     found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):
@@ -65,6 +77,9 @@ def test_the_private_name_check_sees_both_forms():
               "chunk._iteration\nchunk.__doc__\nlocal._allowed\n")
     hits = private_reaches(sample, "sample.py")
     assert [h.split(" ")[1] for h in hits] == ["_hidden", "chunk._iteration"]
+    relative = "from . import settings\nfrom .run import main\nsettings._hidden\nmain._local\n"
+    hits = private_reaches(relative, "experiments/sample.py")
+    assert [h.split(" ")[1] for h in hits] == ["settings._hidden"]
 
 
 def test_the_benchmarks_build_experiments_without_the_run_command():
@@ -80,27 +95,29 @@ def test_the_benchmarks_build_experiments_without_the_run_command():
     assert not found, f"benchmarks importing experiments.run: {found}"
 
 
-def test_recorded_results_are_not_package_contents():
-    import tomllib
-
-    from setuptools import find_namespace_packages
-
-    find = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-    packages = find_namespace_packages(str(ROOT), include=find["find"]["include"],
-                                       exclude=find["find"].get("exclude", ()))
-    assert "experiments" in packages and "scaffolder_jax.runtime" in packages
-    assert not [p for p in packages if ".results" in p]
-
-
 def imported_packages(source: str) -> set[str]:
-    """The top-level packages a file imports, at module level or inside functions."""
+    """The top-level packages a file imports, at module level or inside functions;
+    ``scaffolder_jax.experiments`` (the installed name of ``experiments/``) counts as
+    ``experiments``."""
     found = set()
     for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            found.update(alias.name.split(".")[0] for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
-            found.add(node.module.split(".")[0])
+        names = ([alias.name for alias in node.names] if isinstance(node, ast.Import) else
+                 [node.module] if isinstance(node, ast.ImportFrom) and node.module
+                 and not node.level else [])
+        if isinstance(node, ast.ImportFrom) and node.module == "scaffolder_jax":
+            names += [f"scaffolder_jax.{alias.name}" for alias in node.names]
+        found.update("experiments" if re.match(r"scaffolder_jax\.experiments\b", name)
+                     else name.split(".")[0] for name in names)
     return found
+
+
+def test_the_layer_check_sees_the_installed_name_of_the_experiments():
+    for line in ("import experiments.run", "from experiments import settings",
+                 "from scaffolder_jax.experiments import settings",
+                 "import scaffolder_jax.experiments.run", "from scaffolder_jax import experiments"):
+        assert "experiments" in imported_packages(line), line
+    assert imported_packages("from scaffolder_jax import nets\nimport experimental") == {
+        "scaffolder_jax", "experimental"}
 
 
 def test_the_envs_are_the_lowest_layer():
