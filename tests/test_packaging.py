@@ -122,15 +122,15 @@ def quiet_before_imports(path: pathlib.Path) -> bool:
 
 
 def test_every_program_with_a_main_is_a_console_script():
-    from experiments import console
+    from experiments import scripts
 
     with_main = {path.stem for path in program_files() if defines_main(path)}
-    assert {module for module, _ in console.PROGRAMS.values()} == with_main
-    assert set(SCRIPTS) == set(console.PROGRAMS)
-    for script, (module, quiet) in console.PROGRAMS.items():
+    assert {module for module, _ in scripts.PROGRAMS.values()} == with_main
+    assert set(SCRIPTS) == set(scripts.PROGRAMS)
+    for script, (module, quiet) in scripts.PROGRAMS.items():
         assert script == "scaffolder-" + module.replace("_", "-")
-        assert SCRIPTS[script] == f"{PROGRAMS_PACKAGE}.console:{module}"
-        assert callable(getattr(console, module))
+        assert SCRIPTS[script] == f"{PROGRAMS_PACKAGE}.scripts:{module}"
+        assert callable(getattr(scripts, module))
         # the console script does what python -m does before the program's imports
         assert quiet == quiet_before_imports(ROOT / "experiments" / f"{module}.py"), module
 
@@ -140,26 +140,26 @@ def test_every_program_with_a_main_is_a_console_script():
 def test_a_console_script_exits_with_the_programs_code(monkeypatch, returned, code):
     """A program's integer result is the exit code; anything else (``evaluate`` returns its
     scores) exits 0."""
-    from experiments import console, summarize
+    from experiments import scripts, summarize
 
     installed = []
-    monkeypatch.setattr(console.quiet_interrupt, "install", lambda: installed.append(True))
+    monkeypatch.setattr(scripts.quiet_interrupt, "install", lambda: installed.append(True))
     monkeypatch.setattr(summarize, "main", lambda: returned)
     monkeypatch.setattr(sys, "path", list(sys.path))
-    assert console.launch("summarize", quiet=True) == code
+    assert scripts.launch("summarize", quiet=True) == code
     assert installed == [True]
 
 
 def test_a_console_script_finds_the_working_directorys_modules(monkeypatch, tmp_path):
     """``--import_module=my_tasks`` reaches ./my_tasks.py, as under ``python -m``; the
     working directory comes after the installed packages."""
-    from experiments import console, summarize
+    from experiments import scripts, summarize
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
     monkeypatch.setattr(summarize, "main", lambda: 0)
     before = list(sys.path)
-    console.launch("summarize", quiet=False)
+    scripts.launch("summarize", quiet=False)
     assert sys.path == [*before, str(pathlib.Path.cwd())]
 
 
@@ -187,7 +187,8 @@ for name, target in json.loads(sys.stdin.read()).items():
     module = importlib.import_module(module_name)
     scripts[name] = [module.__file__, callable(getattr(module, function, None))]
 report["scripts"] = scripts
-from scaffolder_jax.experiments import compare, console, experiment
+from scaffolder_jax.experiments import compare, experiment
+from scaffolder_jax.experiments import scripts as programs
 report["child"] = compare.child_command("blind_nav", "scaffolder", "0", "x", None, [])[1:3]
 report["prog"] = experiment.PROG
 out = io.StringIO()
@@ -197,7 +198,7 @@ for how in ("python -m", "console script"):
         if how == "python -m":
             runpy.run_module("scaffolder_jax.experiments.run", run_name="__main__")
         else:
-            console.run()
+            programs.run()
 report["help"] = out.getvalue()
 print(json.dumps(report))
 """
