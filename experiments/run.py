@@ -22,7 +22,7 @@ multi-host environment variables set (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PRO
 from __future__ import annotations
 
 if __name__ == "__main__":  # first, before the imports below: a Ctrl-C in them exits quietly
-    from experiments import quiet_interrupt
+    from . import quiet_interrupt
     quiet_interrupt.install()
 
 import dataclasses
@@ -34,10 +34,10 @@ import time
 
 import yaml
 
-from experiments import console, resume_changes
-from experiments.experiment import (RESUMABLE_CHANGES, Experiment, build, build_parser,
-                                    expand_argv, join_values, parse_args)
-from experiments.settings import UsageError
+from . import console, resume_changes
+from .experiment import (RESUMABLE_CHANGES, Experiment, build, build_parser, expand_argv,
+                         join_values, parse_args)
+from .settings import UsageError
 from scaffolder_jax import logdir_lock
 from scaffolder_jax.checks import INT32_MAX
 from scaffolder_jax.ppo.config import MODEL_FREE_METHODS
@@ -258,7 +258,7 @@ def prepare(experiment: Experiment, argv: list[str], command: str | None = None)
         written.write_text(yaml.safe_dump(to_plain(experiment), sort_keys=False))
         written.replace(logdir / "config.yaml")
         steps = checkpoint_lib.finished_steps(logdir / "checkpoints")
-        tracking.record_launch(logdir, command or shlex.join(["python", "-m", "experiments.run",
+        tracking.record_launch(logdir, command or shlex.join(["python", "-m", f"{__package__}.run",
                                                               *argv]), steps[-1] if steps else None)
     return setup
 
