@@ -1,11 +1,9 @@
-"""``blind_cube``: Blind & Numb Cube (docs/tasks.md §5.6; original
+"""``blind_cube``: docs/tasks.md §5.6, "Blind & Numb Cube" (original
 ``PrivilegedHandManipulateBlockRotateZ_BooleanTouchSensorsDense-v1``).
 
-Rotate a 5 cm cube about z in the Shadow Hand to a goal orientation. Each start rotates the
-cube by a uniform random angle about z (and jitters its position) before the settle; the goal is
-another uniform random rotation about z, and the full quaternion difference counts. The target
-stream sees proprioception, the cube's state at the episode's first observation and the goal;
-the current cube state and touch are privileged. See :mod:`envs_mjx.tasks.shadow_hand`.
+Rotate a 5 cm cube about z in the Shadow Hand to a goal orientation. Target: proprioception, the
+cube's state at the first observation and the goal; privileged: the current cube state and
+touch. The hand, the reward and the reset bank: :mod:`envs_mjx.tasks.shadow_hand` (§5.4).
 """
 
 from __future__ import annotations

@@ -1,81 +1,17 @@
-"""``blind_deaf_piano``: Blind & Deaf Piano (tasks.md §5.3; original
-``RoboPianist-debug-TwinkleTwinkleRousseau-v0``).
+"""``blind_deaf_piano``: docs/tasks.md §5.3, "Blind & Deaf Piano" (original
+``RoboPianist-debug-TwinkleTwinkleRousseau-v0``), where the task, its reward and every departure
+from RoboPianist are defined.
 
-Two Shadow Hands play Twinkle Twinkle (a 7.85 s snippet, 158 control steps at 20 Hz) without
-seeing the score or the keys and without hearing the result. The target stream is the hands'
-joint positions only (``lh_joints_pos``, ``rh_joints_pos``: the two forearm slides, then the 21
-hand joints in tree order). Privileged: ``goal`` (the key-on flags of the 88 keys and the sustain
-flag for this step and the next 10: rows t..t+10 of the note table, zero past the end),
-``fingering`` (which of the 10 fingers must press now), ``piano_state`` (each key's angle over its
-maximum), ``piano_sustain_state`` (the last sustain command), ``prev_action`` (the last action in
-[-1, 1]) and ``prev_reward``.
+Two Shadow Hands play a 7.85 s snippet of Twinkle Twinkle (158 steps at 20 Hz) without seeing the
+score or the keys and without hearing the result. Target: ``rh_joints_pos``, ``lh_joints_pos``;
+privileged: ``goal`` (note-table rows t..t+10), ``fingering``, ``piano_state``,
+``piano_sustain_state``, ``prev_action``, ``prev_reward``.
 
-Action (39): the right hand's 19 actuators (17 joint position servos, then the forearm's x and y
-slides), the left hand's 19, then the sustain pedal. Each maps from [-1, 1] to its control range;
-the pedal command maps to [0, 1] and the pedal is down when it is >= 0.5. The zero action
-drives both forearm slides to the middles of their ranges, where the two forearms meet at the
-middle of the simulated keys and touch (forearm term 0).
-
-Reward, on the note-table row t of the observation the action was taken on (RoboPianist's
-terms and coefficients), with tol(x; [lo, hi], m) = 1 inside the bounds, else 0.1^((d/m)²):
-
-- key press: 0.5 × the mean over keys that should be down of tol(1 − angle/max; [0, 0.05], 0.5)
-  (0 when none should), plus 0.5 if no other key is pressed (within 0.5° of its maximum angle);
-- sustain: tol(goal sustain − pedal down; [0, 0.05], 0.5);
-- energy: −0.005 Σ |actuator force| · |actuator velocity| over the 38 hand actuators;
-- fingering: the mean over the fingers due now of tol(distance from the fingertip site to the
-  key point; [0, 0.01], 0.1), 0 when none is due. The key point is the key geom's centre moved
-  by (0.35 hx, 0, 0.5 hz) in world axes, (hx, hz) its half-length and half-height, as
-  RoboPianist computes it;
-- forearm: 0.5 unless the two forearm boxes touch.
-
-The episode is the song: ``episode_length`` steps (its default: every row of the note table);
-its end sets ``is_last`` only. Reset is deterministic: the model's rest pose, the forearms at
-(0.4, ±0.15, 0.13). The score is the episode return; ``log_f1`` (a metric, nonzero only on the
-episode's last step, so that its episode sum is the value) is the key-press F1 over all (step,
-key) pairs of the episode against the goal, sustain excluded.
-
-Where the MJX version differs from RoboPianist (the hand models, the MIDI and the fingering are
-RoboPianist 1.0.10's, vendored in ``envs_mjx/data/robopianist`` with their Apache-2.0 notice):
-
-- **Collisions**: only the 5 fingertip capsules per hand (against the keys) and one box per
-  forearm (against the other forearm) collide; every other hand geom is visual only, and mesh
-  geoms are removed (the JAX backend collides neither cylinders nor meshes). The fingertip
-  capsules are the ones MuJoCo fits to the distal meshes (RoboPianist's
-  ``primitive_fingertip_collisions``), the forearm box is the bounding box of the forearm's
-  collision mesh; both are stored as numbers below, so no mesh file is needed. The bodies keep
-  the inertials their XML states (every body has one, none comes from a mesh). Contact
-  selection uses contype/conaffinity bits, which pick exactly these 441 pairs. MJX's broad
-  phase, when ``max_geom_pairs`` is set, keeps the pairs whose bounding spheres are nearest;
-  about the key centres those spheres are a poor proxy for a fingertip's distance to a key (a
-  white key's has a 7.7 cm radius), and with a cap of 20 more than half of the touching
-  fingertip-key pairs of random play were culled (none with 80; the worst rank seen was 74
-  of 440). So by default nothing is culled: all 440 capsule-box pairs are tested and
-  ``max_contact_points`` (20, the deepest) caps the contacts, two per touching pair. MJX's
-  capsule-box test still misses some contacts that C MuJoCo finds where a capsule's end meets
-  a key's side edge (seen on black keys). Away from contacts MJX follows C MuJoCo to within a
-  few 1e-3 rad over 50 physics steps (tests/test_piano.py).
-- **Piano**: RoboPianist's 88-key layout and key dimensions, but only the keys from 5 semitones
-  below the piece's lowest note to 5 above its highest (C3…A5 ± 5: 44 keys, computed from the
-  note table) are hinged and collide; the rest are fixed, read 0, and the observation keeps its
-  88 / 89 columns. Key springs, damping, armature and the key contact stiffness (solref 0.01) are
-  RoboPianist's. The base and the floor are visual only.
-- **Hands**: the reduced action space (THJ5, THJ1, LFJ5 removed with their actuators; THJ2 range
-  0–0.698 rad) and, as tasks.md §5.3 fixes, WRJ2 limited to ±0.1745 rad (RoboPianist's piano
-  tasks leave it at −0.524…0.175). Forearm slides ``forearm_tx`` (along the keyboard, limited to
-  the simulated keys) and ``forearm_ty`` (0–0.06 m), position servos with kp 300 and critical
-  damping, as RoboPianist adds them. Gravity compensation through ``body_gravcomp``.
-- **Solver**: Newton, pyramidal cone, 8 iterations and 8 line-search steps (tasks.md §5.3), timestep
-  0.005 s, 10 substeps per control step; impratio 10 as the hand models set it. After a large
-  change of the servo targets, 8 line-search steps leave MJX's solve of the hand joints'
-  friction loss short of C MuJoCo's answer (up to about 2e-3 rad over 50 physics steps; with
-  16 steps the two agree to 1e-5).
-- **Observation timing**: RoboPianist's last observation of an episode repeats the previous
-  goal; here every observation shows rows t..t+10, zero past the song's end.
-- **F1**: pooled over the episode's (step, key) pairs (tasks.md §5.3); RoboPianist's evaluation
-  wrapper averages a per-step F1 instead.
-- **Render**: the evaluation video uses a fixed camera above and in front of the keyboard through
-  the project's ray renderer, drawing the hands' primitive geoms (cylinders as capsules).
+``build_spec`` assembles the scene with ``mujoco.MjSpec``: the vendored RoboPianist hands (read
+through :mod:`envs_mjx.assets`), with the fitted fingertip capsules and forearm boxes stored as
+numbers below, and the piano built here. The note tables come from
+:mod:`envs_mjx.tasks.piano_music`. The reward terms are pure functions of arrays
+(``key_press_reward`` … ``forearm_reward``); ``BlindDeafPiano`` puts them together.
 """
 
 from __future__ import annotations
@@ -497,7 +433,8 @@ def energy_reward(force: jax.Array, velocity: jax.Array) -> jax.Array:
 
 
 def key_points(key_centres: jax.Array, key_half_sizes: np.ndarray) -> jax.Array:
-    """(88, 3) where a fingertip should press each key (module docstring)."""
+    """(88, 3) where a fingertip should press each key: the key centre moved by
+    (0.35 hx, 0, 0.5 hz) in world axes (docs/tasks.md §5.3)."""
     offset = np.stack([0.35 * key_half_sizes[:, 0], np.zeros(len(key_half_sizes)),
                        0.5 * key_half_sizes[:, 2]], axis=-1)
     return key_centres + offset
@@ -539,7 +476,7 @@ def f1_score(true_positives, false_positives, false_negatives) -> jax.Array:
 
 
 class BlindDeafPiano(Env):
-    """Two Shadow Hands play a song they cannot see or hear (module docstring)."""
+    """Two Shadow Hands play a song they cannot see or hear (docs/tasks.md §5.3)."""
 
     @dataclasses.dataclass(frozen=True)
     class Config:

@@ -1,46 +1,15 @@
-"""``blind_locomotion``: Blind Locomotion (tasks.md §5.2; original
-``FOHalfCheetahDynamicHurdles-v0``).
+"""``blind_locomotion``: docs/tasks.md §5.2, "Blind Locomotion" (original
+``FOHalfCheetahDynamicHurdles-v0``), where the task and the MJX version's departures from
+Gymnasium are defined.
 
-HalfCheetah runs forward over a line of hurdles it cannot sense. The target stream is the
-cheetah's proprioception (``robot``: qpos without the root x, and qvel, as Gymnasium's
-observation); only the privileged ``track`` camera, a side view that follows the cheetah, shows
-the hurdles. Reward: forward velocity minus 0.1 ‖a‖², as Gymnasium's HalfCheetah; 1000 steps at
-20 Hz (0.01 s x 5 substeps), never terminal.
+Gymnasium's HalfCheetah runs forward over a line of hurdles it cannot sense (1000 steps at 20 Hz,
+never terminal). Target: ``robot`` (17, proprioception); privileged: ``track``, a 64 x 64 camera
+that follows the cheetah from the side and shows the hurdles.
 
-The model is Gymnasium's ``half_cheetah.xml`` (MIT), read from the pinned wheel
-(:mod:`envs_mjx.assets`) and edited in code with ``mujoco.MjSpec``. Where the MJX version differs
-from the original Gymnasium environment:
-
-- **Hurdles** (the original's parameters are unpublished; tasks.md §5.2 fixes these): six boxes of
-  half-size (0.05, 0.5, 0.15) on mocap bodies, one per world in ``mjx.Data``. A hurdle of height
-  h ~ U(0.05, 0.20) m has its centre at z = h - 0.15, partly below the floor. The first stands
-  2 + U(0, 2) m ahead of the torso at reset, each next one a gap of U(2, 4) m further on. A hurdle
-  more than 3 m behind the torso (after a control step) moves to the front of the line with a
-  fresh gap and height, so the line never ends.
-- **Collisions** are explicit ``<pair>``s only: each of the 8 cheetah capsules with the floor
-  (capsule-plane) and with every hurdle (capsule-box); hurdles never touch the floor, and the
-  cheetah's parts never touch each other (as in the original, whose geoms have conaffinity 0).
-  The pairs take the original cheetah-floor contact parameters (friction 0.4, solref
-  (0.02, 1), solimp (0, 0.8, 0.01)); a hurdle touches like the floor. MJX's broad phase keeps the
-  ``max_geom_pairs`` = 8 capsule-box pairs of the 48 whose bounding spheres are nearest: with the
-  cheetah in its rest pose anywhere between two hurdles at the smallest gap (2 m), at most 7
-  pairs have overlapping bounding spheres, so no pair that can touch is dropped.
-  ``max_contact_points`` = 16 keeps the deepest of the remaining contacts (8 floor pairs x 2,
-  8 hurdle pairs x 2).
-- **Solver**: Newton, pyramidal cone, 4 iterations and 8 line-search steps (tasks.md §2; the
-  original runs MuJoCo's defaults, 100 and 50).
-- **Floor**: an infinite plane (the original's is 40 m square, which a running cheetah leaves
-  behind), drawn with 0.5 m checker squares so that motion shows in the image; textures and the
-  skybox are dropped (the renderer draws flat colours).
-- **Camera**: ``track`` keeps the MJCF's ``trackcom`` camera, which MJX computes itself
-  (``mjx.camlight``) exactly as C MuJoCo does: a fixed orientation looking along +y, the position
-  at a fixed offset from the torso's subtree COM, fovy 45. MuJoCo takes that offset at the model's
-  rest pose, where it is (−0.038, −3, 0.449) rather than the MJCF's (0, −3, 0.3) from the torso
-  body: the camera is where Gymnasium's renderer puts it. A hurdle enters the 64 x 64 view about
-  1.45 m ahead of the torso (its centre; the torso standing at rest height).
-- Observation images show the state of the last physics substep's kinematics (MuJoCo computes
-  poses before integrating; ``envs_mjx.render``), 0.01 s behind ``robot``; hurdles moved after the
-  step have their poses written directly, so they are never drawn where they were.
+``build_spec`` edits Gymnasium's ``half_cheetah.xml`` from the pinned wheel in code: an infinite
+floor, six mocap hurdles, explicit contact pairs, the solver settings. The hurdles live in
+``mjx.Data`` (one line per world); ``place_hurdles`` also writes their body and geom poses, so an
+image of the data shows them where they were just moved.
 """
 
 from __future__ import annotations

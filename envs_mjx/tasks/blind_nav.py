@@ -1,10 +1,6 @@
-"""``blind_nav``: the paper's blind gridworld, used for the TD(λ) study (docs/tasks.md §6.3).
-
-The agent knows only its own cell (target stream); the goal cell is privileged. Each episode
-places agent and goal on distinct uniformly random cells of a 15 x 15 grid. Four moves (−x, +x,
-−y, +y); a move off the grid leaves the agent where it is. Arriving on the goal gives +1 and
-ends the episode (``terminated``); otherwise the reward is 0. The 100-step time limit is the
-episode wrapper's job (``episode_length``).
+"""``blind_nav``: docs/tasks.md §6.3, "Blind Navigation": the paper's blind gridworld, used for
+its TD(λ) study. The agent moves on a 15 x 15 grid to a goal cell it cannot see. Target:
+``agent`` (its own cell); privileged: ``goal`` (the goal cell).
 """
 
 from __future__ import annotations

@@ -1,11 +1,10 @@
-"""``blind_pen``: Blind & Numb Pen (docs/tasks.md §5.5; original
+"""``blind_pen``: docs/tasks.md §5.5, "Blind & Numb Pen" (original
 ``PrivilegedHandManipulatePenRotate_BooleanTouchSensorsDense-v1``).
 
-Rotate a pen (capsule, radius 0.008, half-length 0.1) in the Shadow Hand to a goal orientation.
-The start rotation is the model's (Euler (-1, 1, 0)), not randomised, as in the reference code;
-only the position is jittered. The goal is a uniform random angle in (-pi, pi) about an axis
-drawn uniformly from [-1, 1]^3; the rotation about z is ignored when scoring it
-(:func:`shadow_hand.rotation_angle_ignoring_z`). Streams as ``blind_cube``.
+Rotate a pen in the Shadow Hand to a goal orientation, a spin about its own axis being free
+(:func:`shadow_hand.rotation_angle_ignoring_z`). Streams as ``blind_cube``: proprioception, the
+pen's initial state and the goal as target; its current state and touch privileged. The hand:
+:mod:`envs_mjx.tasks.shadow_hand` (§5.4).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
-"""``blind_pick`` (docs/tasks.md §5.1): find a 5 cm cube on the table by touch, grasp it and lift
-it to a fixed goal. The target stream sees only the gripper (robot_state) and two finger touch
-flags; three 32x32 cameras that show the cube are privileged. Scene, gripper and cameras:
-``envs_mjx.tasks.gripper``.
+"""``blind_pick``: docs/tasks.md §5.1, "Blind Pick": find a 5 cm cube on the table by touch, grasp
+it and lift it to a fixed goal. Target: ``robot_state`` and the two finger ``touch`` flags;
+privileged: three 32 x 32 cameras that show the cube. Scene, gripper and cameras:
+:mod:`envs_mjx.tasks.gripper`.
 """
 
 from __future__ import annotations

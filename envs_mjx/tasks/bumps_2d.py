@@ -1,17 +1,7 @@
-"""``bumps_2d``: find the larger of two bumps on a 4 x 4 grid by touch (docs/tasks.md §6.1).
-
-A finger on a slider moves one cell per step. What it feels (the target stream) is its own cell,
-the binned finger deflection θ and its previous action; the bump cells are privileged. Touch
-reveals a bump only at the finger's own cell, and its size only through θ:
-
-    θ = 2 on a flat cell; on a bump cell θ = 4 (big) or 3 (small) after a move in +x or +y or a
-    stay, and θ = 0 (big) or 1 (small) after a move in −x or −y.
-
-(The original bins the deflection of a simulated compliant finger; this exact table keeps its
-information structure.) Choosing "stay" on the big bump's cell once both bump cells have been
-visited gives reward 1 and ends the episode. A move at the border does nothing and counts as a
-stay in every respect: the recorded previous action, θ and the reward. The 100-step time limit
-is the episode wrapper's job.
+"""``bumps_2d``: docs/tasks.md §6.1, "Bumps-2D": a finger on a slider finds the larger of two
+bumps on a 4 x 4 grid by touch and stays on it once it has felt both. Target: ``obs`` (its cell,
+the binned deflection θ, its previous action); privileged: ``bumps`` (the two bump cells). θ
+comes from the section's fixed table (``deflection``), not from a simulated finger.
 """
 
 from __future__ import annotations
@@ -65,7 +55,7 @@ def sample_layout(key: jax.Array, grid_size: int):
 
 
 def deflection(action: jax.Array, on_big: jax.Array, on_small: jax.Array) -> jax.Array:
-    """θ from the table in the module docstring."""
+    """θ from the table of docs/tasks.md §6.1."""
     pushes_negative = (action == LEFT) | (action == BACKWARD)
     big_theta = jnp.where(pushes_negative, 0, 4)
     small_theta = jnp.where(pushes_negative, 1, 3)

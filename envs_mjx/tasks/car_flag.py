@@ -1,16 +1,6 @@
-"""``car_flag``: COSIL's continuous Car-Flag (docs/tasks.md §6.2).
-
-A car on a line, x ∈ [−1.1, 1.1], driven by a force a ∈ [−1, 1]:
-
-    v ← clip(v + 0.0015 a, −0.07, 0.07),  x ← clip(x + v, −1.1, 1.1),
-    and v ← 0 when the car sits at the left edge moving left.
-
-A green flag stands at +1 or −1 (equally likely) and a red one at the other end. Only inside the
-blue zone, x ∈ [0.3, 0.7], does the target stream show which side is green; the privileged stream
-always shows it. Reward: −0.01 every step, plus +1 on reaching green if the blue zone was
-visited earlier in the episode, plus −1 on reaching red (so the step that reaches red yields
-−1.01, as in the original). The episode terminates when |x| ≥ 1; the 160-step time limit is the
-episode wrapper's job.
+"""``car_flag``: docs/tasks.md §6.2, "Car-Flag", COSIL's continuous Car-Flag: a car on a line must
+reach the green flag, whose side only the blue zone reveals. Target: ``obs`` (position,
+velocity, the flag's side while in the blue zone); privileged: ``flag_side``.
 """
 
 from __future__ import annotations
@@ -45,7 +35,7 @@ def in_blue_zone(x: jax.Array) -> jax.Array:
 
 
 def drive(x: jax.Array, v: jax.Array, force: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """One step of the car's dynamics (module docstring)."""
+    """One step of the car's dynamics (docs/tasks.md §6.2)."""
     v = jnp.clip(v + POWER * force, -MAX_SPEED, MAX_SPEED)
     x = jnp.clip(x + v, -MAX_POSITION, MAX_POSITION)
     v = jnp.where((x <= -MAX_POSITION) & (v < 0), 0.0, v)

@@ -1,29 +1,11 @@
-"""Shared scene, gripper, camera and reward code of the arm tasks (docs/tasks.md §5.1, §5.8).
+"""Shared scene, gripper, camera and reward code of the arm tasks ``blind_pick``,
+``wrist_pick_place`` and ``occluded_pick_place`` (docs/tasks.md §5.1, "Blind Pick", and §5.8,
+"Pick-and-place tasks: what they share", where the gripper-only model and its choices are
+defined).
 
-``blind_pick``, ``wrist_pick_place`` and ``occluded_pick_place`` share one robot: the Fetch
-two-finger gripper of gymnasium-robotics' pick-and-place model, **without the arm**. The arm's
-seven joints are meshes and passive joints that only carry the gripper to a mocap target; the
-MJX version replaces them by a free-floating gripper body welded to that mocap target,
-which keeps the original control scheme (Cartesian mocap deltas + two position-controlled slide
-fingers) and workspace at a fraction of the cost.
-
-Numbers read from gymnasium-robotics' files (never imported as a package; see
-:func:`fetch_gripper`): finger boxes, finger offsets, joint range, armature and damping, finger
-and gripper-link inertials, contact parameters of the gripper class, the grip site, the mocap
-weld's solref/solimp, the finger actuators (kp 30000, ctrlrange 0..0.2), and the palm box, which
-is the bounding box of ``gripper_link.stl`` in the gripper-link frame.
-
-Decisions beyond the original scene (each also stated where it is implemented):
-- the gripper bodies have ``gravcomp=1``: the original arm holds the gripper up; a soft weld alone
-  would let a 9.5 kg free body sag a fraction of a millimetre per step, and since every action
-  re-centres the mocap on the current gripper position (the original ``mocap_set_action``), that
-  sag would accumulate into a steady drift downwards;
-- the palm is visual only (docs/tasks.md lists the colliding pairs; the 7 cm fingers keep a 5 cm
-  cube clear of the palm) and is left out of the wrist camera, which sits inside it;
-- every box-box pair uses condim 4 (the finger-cube grasp's value, docs/tasks.md §5.1; MuJoCo's
-  own mixing rule gives 4 to the finger-table pairs too): MJX compiles one collision function per
-  (geom types, condim) group, and a second box-box group made every compiled step ~20% larger. The
-  cube-table torsional friction is MuJoCo's default 0.005, so resting and sliding barely change.
+``fetch_gripper`` reads the Fetch gripper's numbers from gymnasium-robotics' files (never imported
+as a package); ``scene_xml`` writes the scene as MJCF around them (the pick-and-place scene adds
+the wall and the bin on a mocap body); ``GripperTask`` is the env the three tasks subclass.
 """
 
 from __future__ import annotations
@@ -297,7 +279,7 @@ def _contact_pairs(g: GripperDims, pick_place: bool) -> str:
     """Explicit pairs only (docs/tasks.md §5.1, §5.8). A pair takes no parameters from its geoms, so
     the values MuJoCo would mix from the two geoms are written out: friction = the larger of each,
     solref/solimp = the mean of the gripper class's and MuJoCo's defaults. Box-box pairs use condim
-    4 (one MJX collision group; module docstring), the cube-floor pair condim 3."""
+    4 (one MJX collision group; docs/tasks.md §5.1), the cube-floor pair condim 3."""
     default_friction = (1.0, 1.0, 0.005, 0.0001, 0.0001)
     default_solref, default_solimp = (0.02, 1.0), (0.9, 0.95, 0.001)
     finger_friction = (g.finger_friction[0], g.finger_friction[0], g.finger_friction[1],

@@ -1,44 +1,15 @@
-"""``noisy_monkey``: Noisy Monkey Bars (docs/tasks.md §5.7; original
-``AsymSingleTrajGibbon2DCustomEnv-v0``, the brachiation environment of Reda et al. 2022).
+"""``noisy_monkey``: docs/tasks.md §5.7, "Noisy Monkey Bars" (original
+``AsymSingleTrajGibbon2DCustomEnv-v0``, the brachiation environment of Reda et al. 2022), where
+the task, the model authored here and the departures from the original are defined.
 
 A planar gibbon swings hand over hand along eleven handholds, following a fixed torso reference.
-The privileged stream ``state`` is its clean 71-d state; the target stream ``noisy_state`` is the
-same features computed from raw quantities that each carry independent N(0, σ²) noise
-(σ = 0.05), every step. Actions are 13 joint-target offsets for a PD controller and two grab
-signals. A hand grabs a handhold with a point constraint; progress counts handholds reached.
+Privileged: ``state``, its clean 71-d state; target: ``noisy_state``, the same features computed
+from raw quantities that carry N(0, 0.05²) noise.
 
-Layout of ``state`` and ``noisy_state`` (71): [0] height of the higher hand above the torso;
-[1:4] torso world velocity; [4:6] torso roll, pitch; [6:19] sin and [19:32] cos of the 13 joint
-angles; [32:45] clip(0.1 q̇, −5, 5); [45:47] grab flags (left, right); [47:53] offsets from the
-torso to handholds k−1 and k (k: the next handhold); [53:71] offsets from the torso to the
-reference at t + 1, 6, 11, 16, 21, 26. Offsets are rotated by −pitch.
-
-Where the MJX version differs from the original:
-
-- **Model**: re-authored here in code (``build_spec``; the original gibbon has no licence):
-  a planar root (slide x, slide z, pitch hinge) and 13 actuated hinges (abdomen; hip, knee,
-  ankle per leg; shoulder, elbow, wrist per arm), capsules and spheres of density 700, joint
-  damping 0.1, armature 0.01, 4 cm hand spheres of 0.4 kg, shoulders at y = ±0.16. Only the
-  height (0.63 m) is published; the segment lengths (torso 0.20, upper arm and forearm 0.20,
-  thigh and shin 0.12, foot 0.06, capsule radius 0.03) and joint ranges are plausible choices.
-  The torso is authored upright, so pitch 0 is hanging straight (the original's 90° reset pitch
-  turns its sideways-authored torso upright; the posture term penalises |pitch| ≥ 0.7 from
-  upright either way). No contacts: every geom has contype = conaffinity = 0.
-- **Reset ankles** are at −55°, just inside the ankle range (the original's −90° lies outside
-  the ±60° range used here; a pose exactly on the limit would leave it to float rounding
-  whether the limit constraint is on in the first step).
-- **Grab**: each hand has a ``connect`` equality to its own mocap anchor; a grab moves the
-  anchor to the hand and switches the equality on (``eq_active`` in ``mjx.Data``), a release
-  switches it off. The constraint is soft (MuJoCo's solver), so a hanging hand sags a few
-  millimetres below its anchor.
-- **Reference**: generated, not recorded (:mod:`envs_mjx.tasks.make_monkey_reference`: a point
-  mass on a 0.5 m rod swinging from hold to hold, holds 0.65 m apart).
-- **Noise**: one uniform rule, N(0, σ²) on every raw quantity (torso and hand positions, torso
-  velocity, roll and pitch, joint angles, scaled joint speeds, handhold and reference points)
-  before the features are computed; the grab flags stay clean. The original computes its noisy
-  offsets differently from its clean ones.
-- **Solver**: Newton, 4 iterations, 8 line-search steps (tasks.md §2); timestep 1/480 s,
-  8 substeps per 60 Hz control step.
+``build_spec`` authors the gibbon in code; the reference comes from
+:mod:`envs_mjx.tasks.make_monkey_reference`. Both streams go through ``state_features``, the
+noisy one after noise is added to its ``Raw`` quantities. A grab switches a ``connect`` equality
+to the hand's mocap anchor on and off through ``eq_active``.
 """
 
 from __future__ import annotations
@@ -440,7 +411,7 @@ def rotate_by_minus_pitch(vectors: jax.Array, pitch: jax.Array) -> jax.Array:
 
 
 def state_features(raw: Raw) -> jax.Array:
-    """The 71-d state (module docstring) from raw quantities."""
+    """The 71-d state (docs/tasks.md §5.7) from raw quantities."""
     pitch = raw.roll_pitch[1]
     holds = rotate_by_minus_pitch(raw.holds - raw.torso, pitch)
     reference = rotate_by_minus_pitch(raw.reference - raw.torso, pitch)

@@ -1,33 +1,15 @@
-"""The note tables of ``blind_deaf_piano``, made offline from a MIDI file.
+"""The note tables of ``blind_deaf_piano``, made offline from the vendored MIDI file
+(docs/tasks.md §5.3, "Blind & Deaf Piano", note tables: the trimming and sampling rules).
 
-``python -m envs_mjx.tasks.piano_music`` reads the vendored MIDI file
-(``envs_mjx/data/robopianist/twinkle-twinkle-trimmed.mid``) and writes two tables next to it:
-
-- ``twinkle_goal.npy``: uint8 (T, 89), per control step the 88 key-on flags (key 0 = A0) and the
-  sustain pedal flag;
-- ``twinkle_fingering.npy``: int8 (T, 10), per control step and finger (right hand thumb to little
-  finger, then the left hand) the key that finger must press, or -1.
-
-The task reads only these tables. The steps follow RoboPianist 1.0.10, which goes through
-``note_seq``, pretty_midi and its own piano roll; they are re-written here without those
-packages, for single-part files:
-
-1. Parse the file (a small standard-MIDI reader: running status, meta and sysex events). Tempo
-   changes come from the first track only and note-offs close every open note of their pitch
-   begun on an earlier tick, as pretty_midi does. Notes are listed in the order they close.
-2. Give the notes their fingering (:data:`FINGERING`, RoboPianist's annotation of this piece) in
-   order of start time (ties keep the listed order).
-3. Trim the silence: keep the span from the first listed note's start to the last listed note's
-   end, shifted to start at 0; notes are truncated at the end, and the last sustain event
-   before the start is moved to time 0 (``note_seq``'s ``extract_subsequence``).
-4. Sample at 20 Hz: ``int(duration * 20 + 1)`` frames; a note covers frames
-   ``int(start * 20)`` up to ``max(that + 1, ceil(end * 20))``. A note that starts on a frame
-   where the same key was already down leaves that key off for its first frame, so that a key
-   struck again is released in between. The pedal is down from a control-64 event of value
-   >= 64 until one of value < 64 (several events in one frame: the last counts).
-
-Times are computed in the same floating-point order as those packages, so frame boundaries fall
-where theirs do.
+``python -m envs_mjx.tasks.piano_music`` reads ``twinkle-twinkle-trimmed.mid`` in
+``envs_mjx/data/robopianist`` and writes next to it ``twinkle_goal.npy`` (uint8 (T, 89)) and
+``twinkle_fingering.npy`` (int8 (T, 10)); the task reads only these tables. The steps follow
+RoboPianist 1.0.10 (``note_seq``, pretty_midi, its own piano roll) without those packages: a small
+standard-MIDI reader (running status, meta and sysex events; tempo changes from the first track
+only; a note-off closes every open note of its pitch begun on an earlier tick, as pretty_midi
+does; notes listed in the order they close), then fingering, trimming and sampling. Times are
+computed in the same floating-point order as those packages, so frame boundaries fall where
+theirs do.
 """
 
 from __future__ import annotations
@@ -230,7 +212,7 @@ def trim_silence(notes: list[Note], pedal: list[Pedal]) -> tuple[list[Note], lis
 
 def tables(notes: list[Note], pedal: list[Pedal], duration: float,
            dt: float = CONTROL_DT) -> tuple[np.ndarray, np.ndarray]:
-    """The goal (T, 89) and fingering (T, 10) tables of trimmed notes (see the module doc)."""
+    """The goal (T, 89) and fingering (T, 10) tables of trimmed notes (docs/tasks.md §5.3)."""
     fps = 1 / dt
     frames = int(duration * fps + 1)
     down = np.zeros((frames, 128), bool)

@@ -1,7 +1,8 @@
-"""``wrist_pick_place`` and ``occluded_pick_place`` (docs/tasks.md §5.8-§5.10): pick the cube and
-place it in a bin standing on a wall at the table's far edge. The two tasks differ only in which
-64x64 cameras are target and which are privileged. Scene, gripper and cameras:
-``envs_mjx.tasks.gripper``.
+"""``wrist_pick_place`` and ``occluded_pick_place``: docs/tasks.md §5.8-§5.10, "Pick-and-place
+tasks: what they share", "Wrist-Camera Pick-and-Place" and "Occluded Pick-and-Place": pick the
+cube and place it in a bin standing on a wall at the table's far edge. Target: ``robot_state``,
+``touch`` and one 64 x 64 camera; privileged: two others (which ones is all the two tasks differ
+in). Scene, gripper and cameras: :mod:`envs_mjx.tasks.gripper`.
 """
 
 from __future__ import annotations

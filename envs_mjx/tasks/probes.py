@@ -1,33 +1,10 @@
-"""Probe tasks: tiny pure-JAX problems whose values and best actions are known in closed form.
+"""Probe tasks: tiny pure-JAX problems whose values and best actions are known in closed form
+(docs/tasks.md §7, "Probe tasks", with each probe's streams, reward and analytic answer).
 
-They exist to check that a learner learns (``tests/test_learning.py``), one ingredient at a
-time, in the spirit of the classic RL debugging probes: a critic that cannot fit a constant
-return, or an actor that cannot follow a visible cue, shows up here within a few thousand
-updates, long before a real task would say anything. Every probe is also a registered env, so
-``python -m experiments.run --env=probe_cue --configs=debug`` trains on it like on any task.
-
-Each probe's analytic answer is a function of its config and the discount γ:
-
-- ``probe_constant``: reward 1 on every one of ``episode_length`` steps, then the episode
-  terminates. The target stream shows the fraction of the episode left (so the end can be
-  predicted), the privileged stream a random bit that changes nothing (a value must not depend
-  on it). Value of the first state: Σ_{k<T} γ^k = (1 − γ^T) / (1 − γ).
-- ``probe_sign``: one step. The target stream shows a random bit b; the reward is +1 if b = 1,
-  else −1, whatever the action. Value of the first state: +1 or −1 by the bit.
-- ``probe_cue``: one step, ``num_actions`` actions. The target stream shows the rewarded action
-  one-hot; that action gives reward 1, every other 0. The best policy's success rate is 1; a
-  uniform policy's is 1 / ``num_actions``.
-- ``probe_privileged_cue``: one step, two actions. The rewarded action a* is a bit p shown only in
-  the privileged stream (the target stream is a constant). Reward: [a = a*] + b·p (b =
-  ``bonus``, 1), so a policy that sees p succeeds always (return 1 + b for p = 1, 1 for p = 0),
-  while for a policy blind to p both actions are worth (1 + b) / 2 on average and its success
-  rate is 1/2. For a blind policy choosing action 1 with probability q, the value given p is
-  b + q (p = 1) and 1 − q (p = 0), and (1 + b) / 2 over both: a critic that reads the
-  privileged state should learn the first two, a critic on the target state alone the average.
-
-Observations span [0, ``obs_scale``] (10; ``OBS_SCALE`` says why). The score of every probe is
-the episode's success (``probe_cue``, ``probe_privileged_cue``: the rewarded action was taken)
-or its return (the other two).
+They check that a learner learns (``tests/test_learning.py``), one ingredient at a time, and are
+registered envs like any task. Each probe class computes its own answers from its config and the
+discount (``value``, ``blind_value``, ``sighted_value``); observations span [0, ``obs_scale``]
+(``OBS_SCALE`` says why).
 """
 
 from __future__ import annotations

@@ -1,31 +1,13 @@
-"""The Shadow Hand in MJX, shared by ``blind_cube`` and ``blind_pen`` (docs/tasks.md §5.4-§5.6)
-and by ``visual_cube`` and ``visual_pen`` (§5.11-§5.13, :mod:`envs_mjx.tasks.visual_hand`).
+"""The Shadow Hand in MJX, shared by ``blind_cube`` and ``blind_pen`` (docs/tasks.md §5.4,
+"Shadow Hand tasks: what they share", and §5.5-§5.6) and by ``visual_cube`` and ``visual_pen``
+(§5.11-§5.13, :mod:`envs_mjx.tasks.visual_hand`). §5.4 lists the streams, the reward and every
+edit of Gymnasium-Robotics' touch-sensor hand scene.
 
-The model is Gymnasium-Robotics' touch-sensor hand scene, read from the pinned wheel
-(:mod:`envs_mjx.assets`) and edited in code with ``mujoco.MjSpec`` for MJX's JAX backend:
-
-- meshes and textures are dropped: every mesh geom of the hand is visual only, bodies carry
-  explicit inertials, and the renderer draws primitives only. The forearm's convex collision
-  mesh becomes a box (its bounding box in the forearm frame).
-- all collisions are explicit ``<pair>``s: the object against each of the hand's 20 capsules and
-  boxes and the floor (contact parameters mixed from the two geoms with MuJoCo's rules), plus the
-  model's own 19 hand-hand pairs (condim 1). The 1 mm boxes ``V_thbase`` / ``V_thhub`` lose their
-  0.0005 margin and collide with nothing: they sit inside the palm box and the thumb capsules.
-  ``max_contact_points`` caps each condim group (MJX keeps the deepest contacts).
-- the goal copy ``target`` becomes a mocap body; Newton solver, pyramidal cone, capped iterations.
-- touch: the 92 native TOUCH sensors (``touch_regions=92``), or 20 coarse region sites, each the
-  bounding box of its member sites (``touch_regions=20``). Other sensors are removed (joint
-  positions are read from qpos; the 5 extra fingertip sensors are unused).
-
-Touch is computed once per control step, not at every substep: the physics steps with sensors
-disabled and ``mjx.sensor_acc`` then runs on the final data. MuJoCo evaluates sensors inside the
-step before integrating, so this gives exactly the ``sensordata`` a plain ``mj_step`` loop leaves
-behind (contacts and forces of the last substep), at 1/20 of the cost.
-
-Resets draw from a bank of pre-settled start states built once with C MuJoCo (``mujoco.rollout``,
-multithreaded; 10 zero-action control steps; states with the object at z <= 0.04 discarded) and
-cached on disk under ``$SCAFFOLDER_CACHE`` (default ``~/.cache/scaffolder_jax``), keyed by the
-model, bank size, seed and MuJoCo version. The goal is drawn fresh at every reset.
+``build_spec`` makes those edits in code with ``mujoco.MjSpec``. Touch is computed once per
+control step: the physics steps with sensors disabled and ``mjx.sensor_acc`` then runs on the
+final data, which gives the ``sensordata`` a plain ``mj_step`` loop leaves behind (MuJoCo
+evaluates sensors before integrating). ``cached_reset_bank`` builds the settled start states with
+C MuJoCo (``mujoco.rollout``) and caches them on disk.
 """
 
 from __future__ import annotations

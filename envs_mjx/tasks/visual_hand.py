@@ -1,33 +1,15 @@
-"""``visual_cube`` and ``visual_pen``: the Shadow Hand tasks with a top-down camera in the target
-stream (docs/tasks.md §5.11-§5.13; originals
-``PrivilegedHandManipulateBlockRotateZ_ImageBooleanTouchSensorsDense-v1`` and
-``PrivilegedHandManipulatePenRotate_ImageBooleanTouchSensorsDense-v1``).
+"""``visual_cube`` and ``visual_pen``: docs/tasks.md §5.11-§5.13, "Visual Shadow Hand tasks",
+"Visual Pen" and "Visual Cube", where the camera, the colouring and the departures from the
+original image tasks are defined.
 
-Physics, action, reward, reset and score are those of ``blind_cube`` / ``blind_pen``. The streams:
+The blind hand tasks (§5.4-§5.6) with a 64 x 64 top-down camera in the target stream. Target:
+``observation`` (48, no initial object state), ``desired_goal``, ``camera_hand``; privileged:
+``object`` and ``touch``, as the blind tasks.
 
-- target: ``observation`` (48) = robot qpos and qvel (no initial object state), ``desired_goal``
-  (7) and ``camera_hand``, a 64 x 64 x 3 image from the fixed camera above the hand (fovy 90),
-  rendered every step for every world. The goal copy ``target`` is drawn 0.1 m beside the object
-  in x, so the image shows both the object and the orientation to reach.
-- privileged: ``object`` (13) and ``touch``, as the blind tasks; o⁺ is o⁻ plus these, so the
-  privileged stream also sees the camera (the reference code's scaffolded pen encoder leaves
-  the camera out; this follows the paper).
-
-Where the MJX version differs from the original:
-
-- the original renders the hand's meshes with MuJoCo's OpenGL renderer and textures; here the
-  project's ray-cast renderer draws the hand's collision capsules and boxes, the forearm's box,
-  the object, its goal copy and the floor (flat colour, made opaque), with headlight shading
-  and no textures.
-- the cube's texture, which tells its faces apart, becomes six flat face colours plus a small
-  white plate near one corner of each face, so that no rotation of the cube looks like another;
-  the pen's two ends get different colours (red and blue). The goal copy gets the same
-  colouring. These are thin visual boxes and capsules without mass or collisions, added to the
-  scene through :meth:`ShadowHandTask.edit_spec`; the physics, and hence the reset bank (shared
-  with the blind task on disk), are unchanged.
-- at reset the kinematics are computed explicitly before rendering (bank states start from
-  ``mjx.make_data``). After a step the image shows the geom poses of the last substep's forward
-  pass, one 2 ms substep behind the returned ``qpos``, as in the arm tasks.
+``_VisualHand`` is mixed in before ``BlindCube`` / ``BlindPen``: its ``edit_spec`` adds the
+massless, collision-free colour geoms (``mark_cube``, ``mark_pen``) and makes the floor opaque,
+so the physics and the reset bank (``reset_bank_tag``) stay the blind task's. Bank states enter as
+qpos on fresh data, so ``start_from`` computes the kinematics before the first image.
 """
 
 from __future__ import annotations
