@@ -8,7 +8,7 @@ must then fail.
 | reward head detached | the reward loss is dropped: the head keeps its initial output | the critic's value of a constant return |
 | critic target shifted | the critic regresses R_{t+1} instead of R_t | the critic's value of a constant return |
 | embeddings untrained | the embed head's loss is dropped: ê⁻ in NLI carries no information | π⁻ learns to look |
-| prior in NLI | NLI's target chain steps the prior, never seeing ê⁻ | π⁻ learns to look (not caught yet: an expected failure) |
+| prior in NLI | NLI's target chain steps the prior, never seeing ê⁻ | π⁻ learns to look |
 | π⁻ frozen | π⁻'s gradient is zeroed before its optimiser step | π⁻ learns to look |
 
 Each variant is a whole probe training run (about two minutes of a core), so the module is
@@ -99,9 +99,7 @@ def _constant_check(tmp_path):
 
 
 def _look_check(tmp_path):
-    _, _, scores = learning.train(tmp_path, "probe_look", "scaffolder", learning.LOOK_STEPS,
-                                  *learning.PROBE_FLAGS)
-    return learning.look_problems(scores)
+    return learning.look_problems(learning.train_look(tmp_path))
 
 
 @pytest.mark.parametrize("breaks, check", [
@@ -109,13 +107,9 @@ def _look_check(tmp_path):
     (_reward_head_detached, _constant_check),
     (_critic_target_shifted, _constant_check),
     (_embeddings_untrained, _look_check),
-    # Not caught yet: with the prior in NLI's target chain π⁻ still learnt to look, 0.984 of
-    # 64 episodes at 4,000 env steps (0.984 with λ = 1 too, so not through the critic's
-    # bootstrap). Looking then has no imagined value, so its policy drifts there unforced;
-    # a probe that pins that down is still owed.
-    pytest.param(_prior_in_nli, _look_check, marks=pytest.mark.xfail(
-        strict=True, reason="probe_look does not yet catch a target chain that steps the "
-                            "prior (π⁻ reached 0.984)")),
+    # Caught since looking costs 0.1 (probe_look's look_cost): without the cost π⁻ drifted to
+    # looking here (0.984) although its imagined chain never showed it the view.
+    (_prior_in_nli, _look_check),
     (_target_policy_frozen, _look_check),
 ], ids=["advantages_zeroed", "reward_head_detached", "critic_target_shifted",
         "embeddings_untrained", "prior_in_nli", "target_policy_frozen"])

@@ -32,6 +32,7 @@ PROBE_STEPS = 3_000         # env steps (= updates at the debug train ratio) per
 CUE_STEPS = 3_000
 LOOK_STEPS = 4_000
 LOOK_MIN_SUCCESS = 0.95     # looking first always: 1.0; looking half the time: 0.75
+LOOK_SEEDS = "0,1"          # trained together; each must reach LOOK_MIN_SUCCESS
 NAV_STEPS = 20_000
 NAV_MIN_SUCCESS = 0.85
 VALUE_TOLERANCE = 0.10      # relative
@@ -119,12 +120,25 @@ def cue_problems(scores) -> list[str]:
     return [] if score >= 0.95 else [f"π⁻ follows the cue in {score:.3f} of the episodes"]
 
 
-def look_problems(scores) -> list[str]:
+def final_target_scores(logdir) -> dict[int, float]:
+    """Each seed's π⁻ score at the run's last evaluation."""
+    records = [json.loads(line) for line in (logdir / "scores.jsonl").read_text().splitlines()]
+    last = max(record["step"] for record in records)
+    return {r["seed"]: r["score"] for r in records
+            if r["step"] == last and r["policy"] == "target"}
+
+
+def look_problems(seed_scores: dict[int, float]) -> list[str]:
     # a π⁻ that looks with probability q succeeds with probability (1 + q) / 2: 0.75 at q = 1/2
-    score = scores["target"]["score"]
-    return [] if score >= LOOK_MIN_SUCCESS else [
-        f"π⁻ succeeds in {score:.3f} of the episodes (it looks first in about "
-        f"{max(2 * score - 1, 0):.2f})"]
+    return [f"seed {seed}: π⁻ succeeds in {score:.3f} of the episodes (it looks first in about "
+            f"{max(2 * score - 1, 0):.2f})"
+            for seed, score in seed_scores.items() if score < LOOK_MIN_SUCCESS]
+
+
+def train_look(tmp_path) -> dict[int, float]:
+    """probe_look for Scaffolder, LOOK_SEEDS vmapped; each seed's final π⁻ score."""
+    train(tmp_path, "probe_look", "scaffolder", LOOK_STEPS, *PROBE_FLAGS, f"--seeds={LOOK_SEEDS}")
+    return final_target_scores(tmp_path)
 
 
 # blind_nav keeps DreamerV3's free nats (its observations hold several nats) and the default
@@ -238,8 +252,10 @@ def test_target_only_critic_predicts_the_average(privileged_runs):
 def test_scaffolders_target_policy_learns_to_look_through_nli(tmp_path):
     # Looking pays only through the view it brings at the next step, which π⁻ can value only
     # by imagining it: the target posterior stepping on embeddings predicted from s⁺.
-    _, _, scores = train(tmp_path, "probe_look", "scaffolder", LOOK_STEPS, *PROBE_FLAGS)
-    assert not look_problems(scores), scores["target"]
+    # Every seed must: a learner with its embedding predictor untrained still learnt to look
+    # in one seed of two (the untrained head's output still varies with s⁺).
+    seed_scores = train_look(tmp_path)
+    assert len(seed_scores) == 2 and not look_problems(seed_scores), seed_scores
 
 
 # --------------------------------------------------------------------------------------------

@@ -232,15 +232,19 @@ class ProbeLook(_Probe):
     if the agent looked. A blind policy that looks and then follows the cue succeeds always; one
     that looks with probability q succeeds with probability q + (1 − q) / 2.
 
-    Looking pays only through what the agent will see next, so a target policy learns it only
-    by imagining the view it would get: in Scaffolder, nested latent imagination, where the
-    target posterior steps on target embeddings predicted from the scaffolded state. With the
-    embedding predictor untrained or π⁻'s gradient zeroed, π⁻ does not learn to look
-    (tests/test_learning.py, tests/test_broken_learners.py)."""
+    Looking costs ``look_cost`` (a reward of −0.1 by default) and pays only through what the
+    agent will see next, so a target policy learns it only by imagining the view it would get:
+    in Scaffolder, nested latent imagination, where the target posterior steps on target
+    embeddings predicted from the scaffolded state. The cost makes not looking the answer of
+    any learner that does not value that view: without it, a π⁻ whose imagined chain never
+    sees the view (the prior in its place) still drifted to looking; with it, π⁻ does not learn
+    to look when the embedding predictor is untrained, the target posterior is replaced by the
+    prior, or π⁻'s gradient is zeroed (tests/test_learning.py, tests/test_broken_learners.py)."""
 
     @dataclasses.dataclass(frozen=True)
     class Config:
         obs_scale: float = OBS_SCALE
+        look_cost: float = 0.1
 
     episode_length = 2
     LOOK = 0
@@ -280,8 +284,9 @@ class ProbeLook(_Probe):
         first = physics.step == 0
         success = jnp.logical_and(~first, choice == physics.cue).astype(jnp.float32)
         looked = jnp.where(first, choice == self.LOOK, physics.looked)
+        cost = jnp.where(jnp.logical_and(first, looked), self.config.look_cost, 0.0)
         physics = physics.replace(step=physics.step + 1, looked=looked)
-        return next_state(state, physics, self._observe(physics), reward=success,
+        return next_state(state, physics, self._observe(physics), reward=success - cost,
                           terminated=physics.step >= self.episode_length,
                           info={"sim_state": self._sim_state(physics)},
                           metrics={"success": success,
