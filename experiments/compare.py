@@ -12,6 +12,13 @@ committed results under ``experiments/results/`` are written only when ``--out``
 ``--import_module=MODULE[,MODULE]`` imports modules that register tasks (``envs_mjx.register``)
 here, before ``--env`` is checked, and is passed on to every run.
 
+``--concurrent`` starts every method at once, each with an equal share of the accelerator's
+memory. ``--take_turns`` starts them at once too, so that their compiles (minutes each for the
+large programs, host work) overlap, but each run waits, once compiled and before it allocates
+anything, until no other run of the comparison is training, and then has the whole
+accelerator (``scaffolder_jax.runtime.device_turn``): for runs that do not fit on it together.
+``--wall_budget`` stops every run, training or waiting, at that many seconds from the start.
+
 Rerunning the same command resumes: each run continues from its newest checkpoint, and a run that
 has finished returns at once. A method whose run fails is reported and the others still run; the
 command then exits with 1. A usage error of a run (exit code 2) stops everything.
@@ -53,6 +60,7 @@ import scipy.stats
 from envs_mjx import registry
 from . import safe_yaml, settings
 from .summarize import episodes_by_step, read_jsonl, scores_by_step
+from scaffolder_jax.runtime.device_turn import TURN_VARIABLE
 from scaffolder_jax.runtime.logger import standard_error
 
 LOW, HIGH = "dreamerv3", "dreamerv3_privileged"  # the normalisation's 0 and 1
@@ -63,6 +71,7 @@ RESERVED = ("--method", "--logdir")
 # Where a comparison goes unless --out says otherwise: beside the run command's default logdirs,
 # never into the committed results.
 DEFAULT_OUT = pathlib.Path("logs/compare")
+TURN_FILE = "device_turn.lock"   # in --out: the lock that runs taking turns share
 
 
 class UsageError(Exception):
@@ -408,12 +417,20 @@ def child_command(env: str, method: str, seeds: str, logdir: pathlib.Path, steps
     return command + list(passthrough)
 
 
-def child_environment(concurrent_runs: int) -> dict[str, str]:
+def child_environment(concurrent_runs: int, turn_file: pathlib.Path | None = None
+                      ) -> dict[str, str]:
     """Variables a run gets on top of ours. Runs sharing one accelerator must not each take
     JAX's default 75% of its memory up front: each gets an equal share of 90% unless the
-    user set the share."""
+    user set the share. Runs taking turns (``turn_file``) hold the device one at a time, so
+    each may use 90% of it, but none may take memory before its turn."""
     extra = {"PYTHONUNBUFFERED": "1"}  # progress lines arrive as they are printed
-    if concurrent_runs > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in os.environ:
+    if turn_file is not None:
+        extra[TURN_VARIABLE] = str(turn_file)
+        if "XLA_PYTHON_CLIENT_PREALLOCATE" not in os.environ:
+            extra["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+        if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in os.environ:
+            extra["XLA_PYTHON_CLIENT_MEM_FRACTION"] = "0.900"   # JAX's default is 75%
+    elif concurrent_runs > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in os.environ:
         extra["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / concurrent_runs:.3f}"
     return extra
 
@@ -459,6 +476,7 @@ class Schedule:
     grace_s: float                 # after the stop signal, before a run is killed
     summary_every_s: float         # between summaries written while runs train
     write_summary: Callable[[], None]
+    turn_file: pathlib.Path | None = None   # runs started together train one at a time
 
 
 @dataclasses.dataclass
@@ -476,7 +494,8 @@ class _Scheduler:
         self.jobs, self.schedule, self.launch = jobs, schedule, launch
         self.pending, self.live = list(jobs), {}
         self.outcome = Outcome(codes={}, stopped=[], skipped=[])
-        self.extra_env = child_environment(min(schedule.parallel, len(jobs)))
+        self.extra_env = child_environment(min(schedule.parallel, len(jobs)),
+                                           schedule.turn_file)
         self.kill_at: float | None = None
         self.next_summary = time.monotonic() + schedule.summary_every_s
         self.terminated = threading.Event()   # SIGTERM reached this command
@@ -601,6 +620,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--concurrent", action="store_true",
                         help="train every method at once, as parallel processes on the same "
                              "machine (each with an equal share of the accelerator's memory)")
+    parser.add_argument("--take_turns", action="store_true",
+                        help="start every method at once so that their compiles overlap, but "
+                             "let them train one at a time, each with the whole accelerator "
+                             "(for runs that do not fit its memory together)")
     parser.add_argument("--wall_budget", type=float, default=0.0,
                         help="seconds from the start after which every run is stopped with a "
                              "checkpoint and the summary written (0: no limit); rerunning the "
@@ -679,10 +702,15 @@ def main(argv: list[str] | None = None, launch: Launcher = start_method) -> int:
         jobs = [(method, child_command(args.env, method, args.seeds, runs_dir / method,
                                        args.steps, passthrough, args.import_module))
                 for method in args.methods]
-        schedule = Schedule(parallel=len(jobs) if args.concurrent else 1,
+        turn_file = None
+        if args.take_turns:
+            args.out.mkdir(parents=True, exist_ok=True)
+            turn_file = args.out / TURN_FILE
+        schedule = Schedule(parallel=len(jobs) if args.concurrent or args.take_turns else 1,
                             deadline=started + args.wall_budget if args.wall_budget else None,
                             grace_s=args.grace, summary_every_s=args.summary_every,
-                            write_summary=lambda: summarise_runs(final=False))
+                            write_summary=lambda: summarise_runs(final=False),
+                            turn_file=turn_file)
         outcome = run_methods(jobs, schedule, launch)
         if outcome.usage_error is not None:
             print(f"error: {__package__}.run rejected the arguments for {outcome.usage_error} "

@@ -11,6 +11,7 @@ import pytest
 import yaml
 
 from experiments import compare
+from scaffolder_jax.runtime.device_turn import TURN_VARIABLE
 from scaffolder_jax.runtime.logger import standard_error
 
 SEEDS = (0, 1, 2)
@@ -305,6 +306,24 @@ def test_concurrent_runs_start_together_and_stop_at_the_wall_budget(tmp_path, ca
     assert "stopped at the wall-clock budget: scaffolder, dreamerv3, dreamerv3_privileged" in out
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert list(summary["methods"]) == ["scaffolder", "dreamerv3", "dreamerv3_privileged"]
+
+
+def test_take_turns_starts_every_run_at_once_with_the_whole_device(tmp_path, monkeypatch,
+                                                                   fast_polling):
+    for name in ("XLA_PYTHON_CLIENT_MEM_FRACTION", "XLA_PYTHON_CLIENT_PREALLOCATE"):
+        monkeypatch.delenv(name, raising=False)
+    calls, processes = [], {}
+    code = compare.main(["--env=blind_nav", "--methods=dreamerv3,dreamerv3_privileged",
+                         "--seeds=3", f"--out={tmp_path}", "--take_turns",
+                         "--wall_budget=0.3", "--summary_every=0.05"],
+                        launch=_live_launcher(calls, processes))
+    assert code == 0
+    assert [live for _, _, live in calls] == [[], ["dreamerv3"]]   # started together
+    for _, env, _ in calls:
+        assert env[TURN_VARIABLE] == str(tmp_path / compare.TURN_FILE)
+        assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"   # nothing taken before its turn
+        assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == "0.900"   # each has all of it
+    assert all(p.signals == [signal.SIGTERM] for p in processes.values())
 
 
 def test_a_run_that_ignores_the_stop_is_killed_after_the_grace(tmp_path, capsys, fast_polling):

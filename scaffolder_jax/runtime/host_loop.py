@@ -27,6 +27,7 @@ from scaffolder_jax.runtime.config import POLICIES, RunConfig, RunState, Setup
 from scaffolder_jax.runtime.evaluation import run_evaluation
 from scaffolder_jax.runtime.logger import Logger, eta_seconds, losses_line, progress_line
 from scaffolder_jax.runtime.seeds import abstract_run_state, init_run_state
+from scaffolder_jax.runtime.device_turn import StoppedWhileWaiting, device_turn, turn_file
 from scaffolder_jax.runtime.signals import RunStopped, StopRequest, handle_stop_signals
 
 
@@ -152,9 +153,9 @@ def _restore_or_init(setup: Setup, checkpointer, abstract_state, logger,
     return state
 
 
-def _prepare(setup: Setup, checkpointer, logger) -> tuple[Compiled, RunState]:
-    """Start compiling, check that the run state fits the device, then restore the newest
-    checkpoint or initialise (both while the chunk still compiles)."""
+def _start_compiles(setup: Setup, checkpointer, logger) -> tuple[Compiled, RunState]:
+    """Check that the run state fits the device, then start compiling (in threads); returns the
+    programs and the abstract run state."""
     abstract = abstract_run_state(setup)
     # the state alone, before anything compiles or is allocated; the chunk's temporaries once
     # it has compiled
@@ -162,7 +163,9 @@ def _prepare(setup: Setup, checkpointer, logger) -> tuple[Compiled, RunState]:
                  setup.run.memory_fraction)
     fresh = checkpointer.latest_step() is None  # a resumed run needs no initialiser
     compiled = compile_run(setup, abstract, report=logger.print, fresh=fresh)
-    return compiled, _restore_or_init(setup, checkpointer, abstract, logger, compiled.init)
+    if turn_file() is not None:
+        compiled.seconds   # runs taking turns compile every program before the device is theirs
+    return compiled, abstract
 
 
 def _await_compiled(setup: Setup, compiled: Compiled, state: RunState, logger) -> None:
@@ -261,9 +264,25 @@ def train(setup: Setup, logdir, logger=None,
 
 def _train_until(setup: Setup, logdir: pathlib.Path, checkpointer, logger, after_evaluation,
                  request: StopRequest, pace: Pace) -> RunState:
-    """``train``'s body: compile, restore or initialise, then chunks until the budget."""
+    """``train``'s body: compile, then, with the device (:mod:`device_turn`), restore or
+    initialise (while the chunk still compiles) and train."""
+    compiled, abstract = _start_compiles(setup, checkpointer, logger)
+    try:
+        with device_turn(logger.print, lambda: request.requested):
+            state = _restore_or_init(setup, checkpointer, abstract, logger, compiled.init)
+            return _train_chunks(setup, logdir, checkpointer, logger, after_evaluation, request,
+                                 pace, compiled, state)
+    except StoppedWhileWaiting:
+        stopped = RunStopped(request.signum, checkpointer.latest_step() or 0, logdir, waiting=True)
+        logger.print(str(stopped))
+        raise stopped from None
+
+
+def _train_chunks(setup: Setup, logdir: pathlib.Path, checkpointer, logger, after_evaluation,
+                  request: StopRequest, pace: Pace, compiled: Compiled,
+                  state: RunState) -> RunState:
+    """Chunks from ``state`` until the budget, with evaluations and checkpoints."""
     run = setup.run
-    compiled, state = _prepare(setup, checkpointer, logger)
     saved_step, saved_at = checkpointer.latest_step(), time.monotonic()
 
     def evaluate(state: RunState, step: int) -> None:

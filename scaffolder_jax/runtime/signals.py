@@ -16,10 +16,12 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 class RunStopped(Exception):
     """Training stopped on a signal after checkpointing; ``exit_code`` is 128 + the signal."""
 
-    def __init__(self, signum: int, step: int, logdir: pathlib.Path):
+    def __init__(self, signum: int, step: int, logdir: pathlib.Path, waiting: bool = False):
         name = signal.Signals(signum).name
-        super().__init__(f"stopped by {name} at env step {step:,} with a checkpoint there; "
-                         f"rerun the same command (logdir {logdir}) to resume")
+        where = (f"while waiting for the device at env step {step:,}, nothing new to save"
+                 if waiting else f"at env step {step:,} with a checkpoint there")
+        super().__init__(f"stopped by {name} {where}; rerun the same command (logdir "
+                         f"{logdir}) to resume")
         self.signum, self.step, self.exit_code = signum, step, 128 + signum
 
 
