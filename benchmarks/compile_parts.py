@@ -45,7 +45,8 @@ import jax.numpy as jnp
 from benchmarks import common
 
 PARTS = ("env_step", "act", "update", "prefill", "chunk", "evaluate", "init", "phase")
-COLUMNS = ["env", "method", "size", "part", "lower_s", "compile_s", "hlo_instructions", "wall_s"]
+COLUMNS = ["env", "method", "size", "part", "lower_s", "compile_s", "hlo_instructions",
+           "temp_bytes", "wall_s"]
 # an instruction line of HLO text: "  name = type op(...)", the ROOT line included
 _INSTRUCTION = re.compile(r"^\s*(ROOT\s+)?[%\w.\-]+\s+=\s", re.MULTILINE)
 
@@ -93,6 +94,15 @@ def hlo_instructions(compiled) -> int | None:
     return len(_INSTRUCTION.findall(text)) if text else None
 
 
+def temp_bytes(compiled) -> int | None:
+    """The compiled program's temporary buffers in bytes, as XLA's buffer assignment plans
+    them (None where the backend gives no memory analysis)."""
+    try:
+        return int(compiled.memory_analysis().temp_size_in_bytes)
+    except Exception:  # noqa: BLE001 - the analysis is optional on some backends
+        return None
+
+
 def time_part(lower, compile_too: bool = True, dump_to: str | None = None) -> dict:
     """Lower (``lower()`` returns a ``jax.stages.Lowered``), then compile, each timed;
     ``dump_to``: a file for the optimised HLO text."""
@@ -100,7 +110,8 @@ def time_part(lower, compile_too: bool = True, dump_to: str | None = None) -> di
     lowered = lower()
     lowered_at = time.perf_counter()
     if not compile_too:
-        return {"lower_s": lowered_at - start, "compile_s": None, "hlo_instructions": None}
+        return {"lower_s": lowered_at - start, "compile_s": None, "hlo_instructions": None,
+                "temp_bytes": None}
     compiled = lowered.compile()
     compiled_at = time.perf_counter()
     if dump_to is not None:
@@ -108,7 +119,7 @@ def time_part(lower, compile_too: bool = True, dump_to: str | None = None) -> di
         with open(dump_to, "w") as file:
             file.write(optimised_text(compiled) or "")
     return {"lower_s": lowered_at - start, "compile_s": compiled_at - lowered_at,
-            "hlo_instructions": hlo_instructions(compiled)}
+            "hlo_instructions": hlo_instructions(compiled), "temp_bytes": temp_bytes(compiled)}
 
 
 def time_compile_phase(setup) -> dict:
@@ -183,7 +194,8 @@ def main(argv=None) -> int:
             compiled = ""
         else:
             compiled = (f", compiled {result['compile_s']:.1f} s, "
-                        f"{result['hlo_instructions']} HLO instructions")
+                        f"{result['hlo_instructions']} HLO instructions, "
+                        f"temporaries {result['temp_bytes']} B")
         print(f"[compile_parts] {part}: lowered {result['lower_s']:.1f} s{compiled}",
               file=sys.stderr, flush=True)
     print(common.markdown_table(records, COLUMNS))

@@ -55,7 +55,7 @@ from scaffolder_jax.dreamer.update import (CRITIC_OF, CRITICS, PROBE_INIT_TAG, T
                                            all_finite, flatten_shapes, flatten_starts,
                                            StepOutput, actor_metrics, make_optimizer,
                                            merge_step, nest_noise, phase, prefixed,
-                                           weighted_total)
+                                           select_flat, weighted_total)
 from scaffolder_jax.dreamer.world_model import WorldModel, compute_dtype, select_keys
 
 f32 = jnp.float32
@@ -142,19 +142,26 @@ class Agent:
                           retnorm={n: dists.retnorm_init() for n in actors},
                           updates=jnp.zeros((), jnp.int32), skipped=jnp.zeros((), jnp.int32))
 
-    def _opt_groups(self, params: dict) -> dict:
-        """Optimiser name → the params it updates."""
+    def _opt_group_names(self, params: dict) -> dict:
+        """Optimiser name → the names of the networks it updates."""
         groups = {}
         if self.dual and self.method.model_opt_shared:
-            groups["model"] = {"wm": params["wm"], "full_wm": params["full_wm"]}
+            groups["model"] = ("wm", "full_wm")
         else:
-            groups["model"] = {"wm": params["wm"]}
+            groups["model"] = ("wm",)
             if self.dual:
-                groups["full_model"] = {"full_wm": params["full_wm"]}
+                groups["full_model"] = ("full_wm",)
         for name in ("actor", "critic", "full_actor", "full_critic", "probe_critic"):
             if name in params:
-                groups[name] = params[name]
+                groups[name] = (name,)
         return groups
+
+    def _opt_groups(self, params: dict) -> dict:
+        """Optimiser name → the params it updates (a network's own params where it is the
+        group's only one; the world models' keyed by name)."""
+        return {name: ({n: params[n] for n in names} if name in ("model", "full_model")
+                       else params[names[0]])
+                for name, names in self._opt_group_names(params).items()}
 
     def _optimizer(self, name: str):
         if name in ("model", "full_model"):
@@ -463,6 +470,16 @@ class Agent:
                           metrics={f"loss/{name}": loss, **prefixed(mets, f"{name}/")},
                           slow={name: new_slow})
 
+    def _select_params(self, finite, params: dict, old_params: dict) -> dict:
+        """The new params where ``finite``, else the old, chosen per optimiser group on the
+        flat vector that ``_apply`` stepped: the choice then fuses into the optimiser's own
+        kernel instead of copying every parameter into one concatenated vector twice."""
+        chosen = dict(params)
+        for names in self._opt_group_names(params).values():
+            chosen.update(select_flat(finite, {n: params[n] for n in names},
+                                      {n: old_params[n] for n in names}))
+        return chosen
+
     def _commit(self, ts: TrainState, params, slow, opt, retnorm, metrics, grads_norms):
         """Apply the update only if every loss and gradient is finite."""
         with phase("commit"):
@@ -474,11 +491,11 @@ class Agent:
             finite = jax.lax.optimization_barrier(all_finite((losses, grads_norms)))
             metrics = {**metrics, **{f"grad_norm/{k}": v for k, v in grads_norms.items()},
                        "nonfinite": 1.0 - finite.astype(f32)}
-            candidate = (params, slow, opt, retnorm)
-            old = (ts.params, ts.slow, ts.opt, ts.retnorm)
-            flat_new, unravel = ravel_pytree(candidate)
-            flat_old, _ = ravel_pytree(old)
-            params, slow, opt, retnorm = unravel(jnp.where(finite, flat_new, flat_old))
+            keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+            params = self._select_params(finite, params, ts.params)
+            slow = {name: select_flat(finite, slow[name], ts.slow[name]) for name in slow}
+            opt = jax.tree.map(keep, opt, ts.opt)   # optax states are flat vectors already
+            retnorm = jax.tree.map(keep, retnorm, ts.retnorm)
             new_ts = TrainState(params=params, slow=slow, opt=opt, retnorm=retnorm,
                                 updates=ts.updates + finite.astype(jnp.int32),
                                 skipped=ts.skipped + (~finite).astype(jnp.int32))

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from scaffolder_jax.dreamer.config import OptConfig
 
@@ -60,6 +61,16 @@ def make_optimizer(config: OptConfig) -> optax.GradientTransformation:
 def all_finite(tree) -> jax.Array:
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
+
+
+def select_flat(flag, new, old):
+    """``new`` where ``flag``, else ``old`` (two pytrees of one structure), chosen on their
+    flattened vectors. Where ``new`` is the unravelled output of a step on the flat vector of
+    ``old`` (``Agent._apply``), both vectors already exist and the choice fuses into that
+    step's kernel."""
+    flat_new, unravel = ravel_pytree(new)
+    flat_old, _ = ravel_pytree(old)
+    return unravel(jnp.where(flag, flat_new, flat_old))
 
 
 def flatten_starts(tree):
