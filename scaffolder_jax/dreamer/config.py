@@ -346,6 +346,11 @@ class AgentConfig:
     # batches stacked (imagine.imagine_nested_and_full). Same values up to float rounding;
     # False runs the two actor steps one after the other.
     imag_fused: bool = True
+    # Recompute each imagination step in the backward pass from its inputs, keeping only its
+    # matmul outputs (rssm.remat_step): the scans' residuals otherwise hold every
+    # intermediate of every step and rollout row, most of a large visual update's memory.
+    # Same values; more work in the backward pass.
+    imag_remat: bool = False
     batch_size: int = 16
     batch_length: int = 64
     budget: int = 1_000_000        # env steps; only the guided_obs schedule reads it
@@ -361,6 +366,9 @@ class AgentConfig:
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
         validate_unroll("imag_unroll", self.imag_unroll)
+        if not isinstance(self.imag_remat, bool):
+            raise ValueError(f"invalid agent config: imag_remat must be true or false, got "
+                             f"{self.imag_remat!r}")
         check_ranges(self, {"dyn_free": NON_NEGATIVE, "rep_free": NON_NEGATIVE,
                             "horizon": AT_LEAST_1, "return_lambda": FRACTION,
                             "imag_horizon": AT_LEAST_1, "batch_size": AT_LEAST_1,

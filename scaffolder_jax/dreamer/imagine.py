@@ -6,8 +6,9 @@ Each returns ``(traj, actor_dist, rewards)``: ``traj`` holds the named state par
 ``cont`` (c₀ = 1 − is_terminal of the start, then the continue head's mode) and ``weight``, all
 with a leading H + 1 axis; ``actor_dist`` the actor's outputs at every state; ``rewards`` r₁…r_H.
 
-Both rollouts' scans unroll ``imag_unroll`` steps per loop iteration, read from the world
-model's config (config.AgentConfig.imag_unroll; rssm.py says why unrolling helps on a GPU).
+Both rollouts' scans unroll ``imag_unroll`` steps per loop iteration and, with ``imag_remat``,
+recompute each step in the backward pass (``scan_options``, from the world model's config:
+config.AgentConfig; rssm.py says why unrolling helps on a GPU).
 """
 
 from __future__ import annotations
@@ -60,6 +61,13 @@ def _nested_trajectory(full_wm: WorldModel, full_params, states: dict, full_stat
     return {**traj, **named_state(states)}, rewards
 
 
+def scan_options(wm: WorldModel) -> dict:
+    """How the rollout scans run, from the world model's config: steps unrolled per loop
+    iteration and whether each step is recomputed in the backward pass."""
+    return {"unroll": config_lib.resolve_unroll(wm.config.imag_unroll),
+            "remat": wm.config.imag_remat}
+
+
 def _stack_first(first, later):
     """Index 0 (the start) before the scan's H outputs, on every leaf."""
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], 0), first, later)
@@ -75,8 +83,7 @@ def imagine(wm: WorldModel, wm_params, actor: Actor, actor_params, start: dict, 
     act = actor.policy(actor_params)
     policy = lambda state, k: act(named_state(state, prefix), k)  # noqa: E731
     states, actions, actor_dist = rssm_lib.imagine(wm.rssm, wm_params["rssm"], start, policy,
-                                                   horizon, noise,
-                                                   unroll=config_lib.resolve_unroll(wm.config.imag_unroll))
+                                                   horizon, noise, **scan_options(wm))
     traj, rewards = _plain_trajectory(wm, wm_params, states, actions, start_terminal, prefix,
                                       discount)
     return traj, actor_dist, rewards
@@ -132,8 +139,9 @@ def imagine_nested(target_wm: WorldModel, target_params, full_wm: WorldModel, fu
         return (state, full_state, action), (state, full_state, action, dist)
 
     xs = (noise["full_latent"], noise["post_latent"], noise["action"][1:], embed_override)
-    _, rest = jax.lax.scan(step, (start, full_start, action0), xs,
-                           unroll=config_lib.resolve_unroll(target_wm.config.imag_unroll))
+    options = scan_options(target_wm)
+    _, rest = jax.lax.scan(rssm_lib.remat_step(step, options["remat"]),
+                           (start, full_start, action0), xs, unroll=options["unroll"])
     states, full_states, actions, actor_dist = _stack_first((start, full_start, action0, dist0),
                                                             rest)
     traj, rewards = _nested_trajectory(full_wm, full_params, states, full_states, actions,
@@ -194,7 +202,9 @@ def imagine_nested_and_full(target: Bound, scaffolded: Bound, actor: Bound, full
     xs = (nested_noise["full_latent"], nested_noise["post_latent"], nested_noise["action"][1:],
           full_noise["latent"], full_noise["action"][1:])
     carry = (start, full_start, full_start, action0, full_action0)
-    _, rest = jax.lax.scan(step, carry, xs, unroll=config_lib.resolve_unroll(target_wm.config.imag_unroll))
+    options = scan_options(target_wm)
+    _, rest = jax.lax.scan(rssm_lib.remat_step(step, options["remat"]), carry, xs,
+                           unroll=options["unroll"])
     first = (start, full_start, action0, dist0, full_start, full_action0, full_dist0)
     (states, nested_fulls, actions, actor_dist, own_fulls, full_actions,
      full_dist) = _stack_first(first, rest)

@@ -351,13 +351,22 @@ def imagine_noise_shapes(rssm: RSSM, batch: int, action_size: int, horizon: int)
             "action": (horizon + 1, batch, action_size)}
 
 
+def remat_step(step: Callable, remat: bool) -> Callable:
+    """An imagination scan's ``step``, or (``remat``, config.AgentConfig.imag_remat) the same
+    function recomputed in the backward pass from its inputs with only its matmul outputs
+    saved: without it the scan keeps every intermediate of every step for the backward pass."""
+    if not remat:
+        return step
+    return jax.checkpoint(step, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable)
+
+
 def imagine(rssm: RSSM, params, start: dict, policy: Callable, horizon: int, noise: dict,
-            unroll: int = 1):
+            unroll: int = 1, remat: bool = False):
     """Roll the prior forward ``horizon`` steps from ``start`` (N, ...) with
     ``policy(state, action_noise) -> (action, aux)``; ``noise`` as
     :func:`imagine_noise_shapes`; ``unroll``: steps per scan iteration
-    (config.AgentConfig.imag_unroll). Returns (states, actions, auxes), each with a leading H + 1
-    axis (index 0 = start)."""
+    (config.AgentConfig.imag_unroll); ``remat``: :func:`remat_step`. Returns (states, actions,
+    auxes), each with a leading H + 1 axis (index 0 = start)."""
     action0, aux0 = policy(start, noise["action"][0])
 
     def step(carry, step_noise):
@@ -367,7 +376,7 @@ def imagine(rssm: RSSM, params, start: dict, policy: Callable, horizon: int, noi
         action, aux = policy(state, action_noise)
         return (state, action), (state, action, aux)
 
-    _, rest = jax.lax.scan(step, (start, action0), (noise["latent"], noise["action"][1:]),
-                           unroll=unroll)
+    _, rest = jax.lax.scan(remat_step(step, remat), (start, action0),
+                           (noise["latent"], noise["action"][1:]), unroll=unroll)
     stack = lambda first, later: jnp.concatenate([first[None], later], 0)  # noqa: E731
     return jax.tree.map(stack, (start, action0, aux0), rest)
