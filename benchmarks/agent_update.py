@@ -28,7 +28,7 @@ from benchmarks import common
 from envs_mjx import registry
 from experiments.settings import (UsageError, agent_config, apply_dotted, has_task_settings,
                                   task_settings)
-from scaffolder_jax.dreamer.agent import Agent
+from scaffolder_jax.dreamer.agent import make_agent
 from scaffolder_jax.dreamer.config import AgentConfig, resolve_unroll
 
 COLUMNS = ["env", "method", "size", "seeds", "precision", "compile_s", "update_ms",
@@ -78,7 +78,7 @@ def compiled_update(env_name, method, size, seeds, precision, overrides=()):
             raise UsageError(f"override --{key}: only agent.* fields change an update")
         tree = apply_dotted(tree, key, text)
     config = tree.agent
-    agent = Agent(config, env.obs_spec, env.action_spec)
+    agent = make_agent(config, env.obs_spec, env.action_spec)
     rng = np.random.default_rng(0)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     states = jax.jit(jax.vmap(agent.init))(keys)

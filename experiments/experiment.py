@@ -524,7 +524,7 @@ def build(experiment: Experiment):
     from envs_mjx import assets
     from envs_mjx.assets import AssetError
     from scaffolder_jax.dreamer import programs as dreamer_programs
-    from scaffolder_jax.dreamer.agent import Agent
+    from scaffolder_jax.dreamer.agent import make_agent
     from scaffolder_jax.ppo import programs as ppo_programs
 
     settings = {f.name: getattr(experiment.task, f.name)
@@ -547,7 +547,7 @@ def build(experiment: Experiment):
         except ValueError as error:  # the rollout must split into whole minibatches
             raise UsageError(f"the PPO settings (--run.num_envs, --agent.*): {error}") from None
     try:
-        agent = Agent(experiment.agent, task.obs_spec, task.action_spec)
+        agent = make_agent(experiment.agent, task.obs_spec, task.action_spec)
     except ValueError as error:  # settings the task's observations cannot serve (e.g. keys)
         raise UsageError(f"the agent settings (--agent.*) for {experiment.env}: {error}"
                          ) from None

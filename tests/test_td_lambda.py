@@ -18,7 +18,7 @@ import pytest
 from experiments import experiment as experiment_lib
 from experiments import td_lambda as command
 from scaffolder_jax.dreamer import td_lambda
-from scaffolder_jax.dreamer.agent import Agent
+from scaffolder_jax.dreamer.agent import Agent, make_agent
 from scaffolder_jax.dreamer.config import apply_overrides, make_agent_config
 from scaffolder_jax.runtime.seeds import init_run_state
 
@@ -119,8 +119,12 @@ def without_probe(tree: dict) -> dict:
 
 def test_the_probe_critic_changes_no_other_parameter(setup, experiment):
     task, config = setup.task, experiment.agent
-    agents = {probe: Agent(dataclasses.replace(config, td_probe=probe), task.obs_spec,
-                           task.action_spec) for probe in (False, True)}
+    agents = {probe: make_agent(dataclasses.replace(config, td_probe=probe), task.obs_spec,
+                                task.action_spec) for probe in (False, True)}
+    # the probe is an addition to the Agent, which knows nothing of it
+    assert type(agents[False]) is Agent and isinstance(agents[True], td_lambda.ProbedAgent)
+    assert not hasattr(agents[False], "probe_critic")
+    assert set(agents[True].critics) == set(agents[False].critics) | {"probe_critic"}
     batch = random_batch(agents[True], config.batch_size, config.batch_length)
     key, init_key = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
     out = {}
@@ -150,8 +154,8 @@ def test_the_probe_needs_nested_latent_imagination(setup):
     for method in ("dreamerv3", "no_scaff_wm"):
         config = make_agent_config(method, "debug")
         with pytest.raises(ValueError, match="td_probe needs a method whose π⁻ trains by"):
-            Agent(dataclasses.replace(config, td_probe=True), setup.task.obs_spec,
-                  setup.task.action_spec)
+            make_agent(dataclasses.replace(config, td_probe=True), setup.task.obs_spec,
+                       setup.task.action_spec)
         with pytest.raises(ValueError, match="td_probe needs"):
             apply_overrides(config, {"td_probe": True})
     with pytest.raises(SystemExit) as exit_info:
@@ -159,6 +163,11 @@ def test_the_probe_needs_nested_latent_imagination(setup):
     assert exit_info.value.code == 2
     with pytest.raises(SystemExit):
         command.parse_args(["--env=blind_nav", "--method=dreamerv3"])
+    # the analysis refuses an agent without the probe
+    plain = make_agent(dataclasses.replace(setup.agent.config, td_probe=False),
+                       setup.task.obs_spec, setup.task.action_spec)
+    with pytest.raises(ValueError, match="needs the probe critic"):
+        td_lambda.check_agent(plain)
     # Agent.values reports the probe's value of an acting carry's s⁻
     values = setup.agent.values(setup.agent.init(jax.random.PRNGKey(0)),
                                 setup.agent.initial_carry(1))

@@ -17,13 +17,16 @@ The preset's switches (config.MethodConfig) decide which networks exist:
   (``actor``) with critic v (``critic``) trained by NLI or in the target WM; π⁺
   (``full_actor``) with v⁺ (``full_critic``) trained in the scaffolded WM, unless
   ``full_policy_rollout_every == 0``.
-- ``td_probe`` (analysis only, NLI presets): ``probe_critic``, a critic on s⁻ alone trained on
-  π⁻'s rollouts in the target WM with R⁻ and C⁻, DreamerV3's way; nothing else reads it
-  (scaffolder_jax/dreamer/td_lambda.py compares its λ-return with NLI's).
+
+Build agents with ``make_agent``: with ``AgentConfig.td_probe`` (analysis only, NLI presets) it
+returns ``td_lambda.ProbedAgent``, this Agent plus a probe critic on s⁻ alone that the TD(λ)
+analysis reads (scaffolder_jax/dreamer/td_lambda.py). Subclasses add critics through
+``critics`` and ``extra_trajectories``; the Agent itself ignores ``td_probe``.
 
 One update (docs/algorithm.md §4.1) is one pure function: world-model step, start states, π⁺ step,
-π⁻ step, v⁺ step, v step. If any loss or gradient is non-finite the whole update is discarded (the
-old state is kept, ``skipped`` counts it) and ``metrics["nonfinite"]`` is 1.
+π⁻ step, v⁺ step, v step, then the steps of critics a subclass adds. If any loss or gradient is
+non-finite the whole update is discarded (the old state is kept, ``skipped`` counts it) and
+``metrics["nonfinite"]`` is 1.
 
 The update stays a small compiled program (docs/architecture.md): one uniform draw for all
 its randomness, flat optimiser states, the finite check once behind an optimisation barrier
@@ -46,12 +49,10 @@ from scaffolder_jax.dreamer.behavior import (FULL_STATE, TARGET_STATE, Actor, Cr
                                              critic_loss, input_size, named_state, slow_update,
                                              state_input)
 from scaffolder_jax.dreamer.actor_losses import explore_actor_loss, target_actor_loss
-from scaffolder_jax.dreamer.config import (SCAFFOLDED, AgentConfig, validate_method,
-                                           validate_td_probe)
+from scaffolder_jax.dreamer.config import SCAFFOLDED, AgentConfig, validate_method
 from scaffolder_jax.dreamer.imagine import (Bound, imagine_nested_and_full, imagine_noise_shapes,
                                             nested_noise_shapes)
-from scaffolder_jax.dreamer.td_lambda import probe_trajectory
-from scaffolder_jax.dreamer.update import (CRITIC_OF, CRITICS, PROBE_INIT_TAG, TrainState,
+from scaffolder_jax.dreamer.update import (CRITIC_OF, CRITICS, TrainState,
                                            all_finite, flatten_shapes, flatten_starts,
                                            StepOutput, actor_metrics, make_optimizer,
                                            merge_step, nest_noise, phase, prefixed,
@@ -74,7 +75,6 @@ def fuses_actor_steps(config: AgentConfig) -> bool:
 class Agent:
     def __init__(self, config: AgentConfig, obs_spec: ObsSpec, action_spec: ActionSpec):
         validate_method(config.method)
-        validate_td_probe(config)
         self.config, self.obs_spec, self.action_spec = config, obs_spec, action_spec
         method = self.method = config.method
         dtype = compute_dtype(config.precision)
@@ -99,7 +99,6 @@ class Agent:
         if self.has_explore_policy:
             self.full_actor = Actor(config.actor, action_spec, FULL_STATE, dtype)
             self.full_critic = Critic(config.critic, FULL_STATE, dtype)
-        self.probe_critic = Critic(config.critic, TARGET_STATE, dtype) if config.td_probe else None
         self.model_opt = make_optimizer(config.model_opt)
         self.actor_opt = make_optimizer(config.actor_opt)
         self.critic_opt = make_optimizer(config.critic_opt)
@@ -117,6 +116,12 @@ class Agent:
     def guided(self) -> bool:
         return self.method.guided_keep_until is not None
 
+    @property
+    def critics(self) -> dict:
+        """Name → every critic that exists: "critic", and where π⁺ exists "full_critic"."""
+        return {name: getattr(self, name) for name in CRITICS
+                if getattr(self, name) is not None}
+
     # ---- init --------------------------------------------------------------------------------
 
     def init(self, key) -> TrainState:
@@ -131,9 +136,6 @@ class Agent:
             full_feat = input_size(self.config, FULL_STATE)
             params["full_actor"] = self.full_actor.init(keys[4], full_feat)
             params["full_critic"] = self.full_critic.init(keys[5], full_feat)
-        if self.probe_critic is not None:
-            params["probe_critic"] = self.probe_critic.init(jax.random.fold_in(
-                key, PROBE_INIT_TAG), feat)
         opt = {name: self._optimizer(name).init(ravel_pytree(value)[0])
                for name, value in self._opt_groups(params).items()}
         critics = [n for n in CRITICS if n in params]
@@ -151,7 +153,7 @@ class Agent:
             groups["model"] = {"wm": params["wm"]}
             if self.dual:
                 groups["full_model"] = {"full_wm": params["full_wm"]}
-        for name in ("actor", "critic", "full_actor", "full_critic", "probe_critic"):
+        for name in ("actor", "critic", "full_actor", "full_critic"):
             if name in params:
                 groups[name] = params[name]
         return groups
@@ -236,17 +238,14 @@ class Agent:
 
     def values(self, train_state: TrainState, carry: dict) -> dict:
         """Each critic's value of the states an acting step left in ``carry`` (``act``'s
-        output): "critic" (π⁻'s, on its configured inputs: s⁻, or s⁻ and s⁺ for Scaffolder),
-        where π⁺ exists "full_critic" (on s⁺), and with ``td_probe`` "probe_critic" (on s⁻).
-        For analyses and tests: how well the critics know the value of real states."""
+        output), one per ``critics``: "critic" (π⁻'s, on its configured inputs: s⁻, or s⁻
+        and s⁺ for Scaffolder) and where π⁺ exists "full_critic" (on s⁺). For analyses and
+        tests: how well the critics know the value of real states."""
         parts = named_state(carry["state"])
         if "full_state" in carry:
             parts.update(named_state(carry["full_state"], SCAFFOLDED))
         values = {}
-        for name in CRITICS:
-            critic = getattr(self, name)
-            if critic is None:
-                continue
+        for name, critic in self.critics.items():
             missing = [part for part in critic.inputs if part not in parts]
             if missing:
                 raise ValueError(f"{name} reads {missing}, which acting does not compute for "
@@ -361,11 +360,10 @@ class Agent:
             step, trajs["critic"], retnorm["actor"] = self._actor_step(
                 "actor", loss_fn, parts["params"], parts["opt"])
             parts = merge_step(parts, step)
-        if self.probe_critic is not None:
-            # π⁻ as it generated the other critics' trajectories: before its update.
-            trajs["probe_critic"], probe_metrics = probe_trajectory(
-                self, parts["params"], ts.params["actor"], starts, terminal, key)
-            parts = {**parts, "metrics": {**parts["metrics"], **probe_metrics}}
+        extra_trajs, extra_metrics = self.extra_trajectories(parts["params"], ts.params, starts,
+                                                             terminal, key)
+        trajs = {**trajs, **extra_trajs}
+        parts = {**parts, "metrics": {**parts["metrics"], **extra_metrics}}
         for name, (traj, returns) in trajs.items():
             parts = merge_step(parts, self._critic_step(
                 name, traj, returns, parts["params"], parts["slow"], parts["opt"], ts.updates))
@@ -373,6 +371,15 @@ class Agent:
                             parts["metrics"], parts["grad_norms"])
 
     # ---- update pieces -----------------------------------------------------------------------
+
+    def extra_trajectories(self, params, old_params, starts, terminal, key):
+        """The extension point for critics of a subclass (``td_lambda.ProbedAgent``), trained
+        after the actor steps alongside v and v⁺: ({critic name: (traj, returns)}, metrics).
+        ``params`` are the update's so far (world models and actors stepped), ``old_params``
+        the train state's, ``starts``/``terminal`` the imagination starts and ``key`` the
+        update's key. Each critic named must be in ``critics`` and have params, a slow copy
+        and an optimiser state of its name. The Agent's own: none."""
+        return {}, {}
 
     def update_noise_shapes(self, batch: int, length: int) -> dict:
         """Every random number of one update, drawn at once (see dists.uniform_noise)."""
@@ -451,7 +458,7 @@ class Agent:
 
     def _critic_step(self, name, traj, returns, params, slow, opt, updates) -> StepOutput:
         """One critic optimiser step on ``(traj, returns)``, then its slow copy's update."""
-        critic = getattr(self, name)
+        critic = self.critics[name]
         with phase(name):
             (loss, mets), grads = jax.value_and_grad(critic_loss, argnums=2, has_aux=True)(
                 critic, self.config, params[name], slow[name], traj, returns)
@@ -486,3 +493,10 @@ class Agent:
         return new_ts, metrics
 
 
+def make_agent(config: AgentConfig, obs_spec: ObsSpec, action_spec: ActionSpec) -> Agent:
+    """The agent ``config`` describes: ``td_lambda.ProbedAgent`` with ``config.td_probe``, else
+    ``Agent``."""
+    if config.td_probe:
+        from scaffolder_jax.dreamer.td_lambda import ProbedAgent  # it subclasses Agent
+        return ProbedAgent(config, obs_spec, action_spec)
+    return Agent(config, obs_spec, action_spec)

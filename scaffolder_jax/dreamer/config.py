@@ -355,8 +355,9 @@ class AgentConfig:
     ignore_keys: tuple = ("sim_state",)
     # Analysis only (the TD(λ) study, dreamer/td_lambda.py): also train a critic on s⁻
     # alone in the target WM (``probe_critic``), the way DreamerV3 would, so that its λ-return
-    # can be compared with NLI's. Nothing else reads it: every other parameter trains exactly
-    # as without it. Needs a dual preset whose π⁻ trains by NLI (validate_td_probe).
+    # can be compared with NLI's; agent.make_agent then builds td_lambda.ProbedAgent. Nothing
+    # else reads it: every other parameter trains exactly as without it. Needs a dual preset
+    # whose π⁻ trains by NLI (validate_td_probe).
     td_probe: bool = False
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included

@@ -8,7 +8,8 @@ within the collection:
 - R⁺_0, Scaffolder's λ-return: Nested Latent Imagination of π⁻ from (s⁻_t, s⁺_t) with R⁺, C⁺ and
   the critic v(s⁻, s⁺) (``imagine.imagine_nested``);
 - R⁻_0, the target λ-return, DreamerV3's way: imagination of π⁻ in the target WM from s⁻_t with
-  R⁻, C⁻ and the probe critic on s⁻ alone (``AgentConfig.td_probe``).
+  R⁻, C⁻ and the probe critic on s⁻ alone (``ProbedAgent``, what ``agent.make_agent`` builds
+  with ``AgentConfig.td_probe``).
 
 ``summarize`` turns them into mean absolute errors and advantage = MAE(R⁻) − MAE(R⁺) (positive:
 the scaffolded estimate is closer). Every function is pure and jittable; ``make_analysis``
@@ -27,12 +28,17 @@ import math
 import jax
 import jax.numpy as jnp
 
+from jax.flatten_util import ravel_pytree
+
 from envs_mjx import core
 from scaffolder_jax import dists
-from scaffolder_jax.dreamer.behavior import lambda_returns
+from scaffolder_jax.dreamer.agent import Agent
+from scaffolder_jax.dreamer.behavior import TARGET_STATE, Critic, input_size, lambda_returns
+from scaffolder_jax.dreamer.config import validate_td_probe
 from scaffolder_jax.dreamer.imagine import (imagine, imagine_nested, imagine_noise_shapes,
                                             nested_noise_shapes)
-from scaffolder_jax.dreamer.update import PROBE_NOISE_TAG, phase
+from scaffolder_jax.dreamer.update import phase
+from scaffolder_jax.dreamer.world_model import compute_dtype
 
 f32 = jnp.float32
 sg = jax.lax.stop_gradient
@@ -41,6 +47,15 @@ sg = jax.lax.stop_gradient
 # apart from training's and evaluation's (eval_keys folds in 0x5EED).
 ANALYSIS_TAG = 0x7D1C
 ESTIMATES = ("scaffolded", "target")
+# Folded into the update key for the probe critic's rollout noise. A key of its own, not a new
+# name in the update's one draw, because every other network must train exactly as without the
+# probe: a longer draw keeps the numbers of a shorter one only under jax_threefry_partitionable
+# (the default); without it every number changes.
+PROBE_NOISE_TAG = 0x7D1A
+# Folded into the init key for the probe critic's initial parameters, for the same reason: the
+# other networks' keys come from one split that must not change.
+PROBE_INIT_TAG = 0x7D1B
+PROBE = "probe_critic"  # its name in the train state's params, slow copies and optimiser states
 
 
 def collection_shape(episode_length: int, transitions: int) -> tuple[int, int]:
@@ -131,7 +146,7 @@ def lambda_return_estimates(agent, train_state, episodes: dict, key) -> dict:
     scaffolded = _lambda_return(agent, traj, rewards, "critic", train_state)
     traj, _, rewards = imagine(agent.wm, params["wm"], agent.actor, params["actor"], start,
                                terminal, horizon, target_noise, "", cfg.discount)
-    target = _lambda_return(agent, traj, rewards, "probe_critic", train_state)
+    target = _lambda_return(agent, traj, rewards, PROBE, train_state)
     return {"scaffolded": scaffolded.reshape(shape), "target": target.reshape(shape)}
 
 
@@ -162,7 +177,7 @@ def analyse(agent, env: core.Env, num_steps: int, train_state, key) -> dict:
 
 def check_agent(agent) -> None:
     """The analysis needs the probe critic and s⁺ while acting (π⁺ exists)."""
-    if agent.probe_critic is None:
+    if not isinstance(agent, ProbedAgent):
         raise ValueError("the TD(λ) analysis needs the probe critic: set agent.td_probe=true")
     if not agent.has_explore_policy:
         raise ValueError(f"the TD(λ) analysis starts NLI from the real s⁺, which acting "
@@ -186,19 +201,56 @@ def analysis_keys(seeds, env_step: int) -> jax.Array:
                       for seed in seeds])
 
 
+# --------------------------------------------------------------------------------------------
+# The probe critic, trained alongside the agent's own critics
+# --------------------------------------------------------------------------------------------
+
+
+class ProbedAgent(Agent):
+    """The Agent with a probe critic (``AgentConfig.td_probe``; ``agent.make_agent`` builds it):
+    ``probe_critic``, a critic on s⁻ alone trained on π⁻'s rollouts in the target WM with R⁻
+    and C⁻, DreamerV3's way, whose λ-return R⁻_0 the analysis compares with NLI's. It has
+    params, an optimiser state and a slow copy of its own, its step follows the Agent's critic
+    steps (``Agent.extra_trajectories``), and its numbers come from keys of their own
+    (``PROBE_INIT_TAG``, ``PROBE_NOISE_TAG``): every other network trains exactly as in the
+    Agent, and nothing else reads it."""
+
+    def __init__(self, config, obs_spec, action_spec):
+        validate_td_probe(config)
+        super().__init__(config, obs_spec, action_spec)
+        self.probe_critic = Critic(config.critic, TARGET_STATE, compute_dtype(config.precision))
+
+    @property
+    def critics(self) -> dict:
+        return {**super().critics, PROBE: self.probe_critic}
+
+    def init(self, key):
+        ts = super().init(key)
+        probe = self.probe_critic.init(jax.random.fold_in(key, PROBE_INIT_TAG),
+                                       input_size(self.config, TARGET_STATE))
+        opt = self._optimizer(PROBE).init(ravel_pytree(probe)[0])
+        return ts.replace(params={**ts.params, PROBE: probe}, slow={**ts.slow, PROBE: probe},
+                          opt={**ts.opt, PROBE: opt})
+
+    def extra_trajectories(self, params, old_params, starts, terminal, key):
+        # π⁻ as it generated the other critics' trajectories: before its update.
+        traj, metrics = probe_trajectory(self, params, old_params["actor"], starts, terminal, key)
+        return {PROBE: traj}, metrics
+
+
 def probe_trajectory(agent, params, actor_params, starts, terminal, key):
-    """``td_probe``: π⁻ rolled out in the target WM from the target posteriors, with R⁻,
+    """The probe critic's training data: π⁻ rolled out in the target WM from the target posteriors, with R⁻,
     C⁻ and the probe critic's own values (DreamerV3's imagination) → ((traj, λ-returns), its
     metrics). Its noise comes from a key of its own (``PROBE_NOISE_TAG``)."""
     cfg, horizon = agent.config, agent.config.imag_horizon
     noise = dists.uniform_noise(jax.random.fold_in(key, PROBE_NOISE_TAG),
                                 imagine_noise_shapes(agent.wm, terminal.shape[0], horizon))
-    with phase("probe_critic"), phase("imagine"):
+    with phase(PROBE), phase("imagine"):
         traj, _, rewards = imagine(agent.wm, params["wm"], agent.actor, actor_params,
                                    starts["post"], terminal, horizon, noise, "",
                                    cfg.discount)
     traj = jax.tree.map(sg, traj)
-    values = agent.probe_critic.mean(params["probe_critic"], traj)
+    values = agent.probe_critic.mean(params[PROBE], traj)
     returns = sg(lambda_returns(sg(rewards), values, traj["cont"], cfg.discount,
                                 cfg.return_lambda, unroll=horizon))
     return (traj, returns), {"probe_critic/return_mean": returns.mean()}

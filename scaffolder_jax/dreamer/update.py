@@ -18,20 +18,11 @@ sg = jax.lax.stop_gradient
 # The named scopes of one update, outermost first where they nest: the world-model step
 # (encode, observe, the heads' losses, their optimiser steps), each actor step (imagine, then
 # the critic's values and the actor loss; "actors" where both share one rollout scan), each
-# critic step (the probe critic's with its own rollout, ``td_probe``), and the final commit.
+# critic step (that of td_lambda.ProbedAgent's probe critic with its own rollout), and the final
+# commit.
 UPDATE_PHASES = ("world_models", "encode", "observe", "wm_losses", "full_wm_losses",
                  "actor", "full_actor", "actors", "imagine", "actor_loss", "critic",
                  "full_critic", "probe_critic", "optimizer", "commit")
-
-
-# Folded into the update key for the probe critic's rollout noise (``td_probe``). A key of its
-# own, not a new name in the update's one draw, because every other network must train exactly
-# as without the probe: a longer draw keeps the numbers of a shorter one only under
-# jax_threefry_partitionable (the default); without it every number changes.
-PROBE_NOISE_TAG = 0x7D1A
-# Folded into the init key for the probe critic's initial parameters, for the same reason: the
-# other networks' keys come from one split that must not change.
-PROBE_INIT_TAG = 0x7D1B
 
 
 def phase(name: str):
@@ -43,8 +34,8 @@ def phase(name: str):
 
 @struct.dataclass
 class TrainState:
-    params: dict          # wm, [full_wm], actor, critic, [full_actor, full_critic], [probe_critic]
-    slow: dict            # slow critics: critic, [full_critic], [probe_critic]
+    params: dict          # wm, [full_wm], actor, critic, [full_actor, full_critic], [subclasses']
+    slow: dict            # slow critics: critic, [full_critic], [subclasses']
     opt: dict             # optax states: model, [full_model], actor, critic, [full_*]
     retnorm: dict         # return normalisers: actor, [full_actor]
     updates: jax.Array    # int32: applied updates
@@ -75,7 +66,7 @@ def prefixed(metrics: dict, prefix: str) -> dict:
 CRITIC_OF = {"actor": "critic", "full_actor": "full_critic"}
 
 
-CRITICS = ("critic", "full_critic", "probe_critic")  # those that exist carry slow copies
+CRITICS = ("critic", "full_critic")  # Agent's own; those that exist carry slow copies
 
 
 def actor_metrics(name: str, loss, mets: dict) -> dict:
