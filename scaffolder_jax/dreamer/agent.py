@@ -53,10 +53,10 @@ from scaffolder_jax.dreamer.config import SCAFFOLDED, AgentConfig, validate_meth
 from scaffolder_jax.dreamer.imagine import (Bound, imagine_nested_and_full, imagine_noise_shapes,
                                             nested_noise_shapes)
 from scaffolder_jax.dreamer.update import (CRITIC_OF, CRITICS, TrainState,
-                                           all_finite, flatten_shapes, flatten_starts,
+                                           flatten_shapes, flatten_starts,
                                            StepOutput, actor_metrics, make_optimizer,
                                            merge_step, nest_noise, phase, prefixed,
-                                           select_flat, weighted_total)
+                                           commit, weighted_total)
 from scaffolder_jax.dreamer.world_model import WorldModel, compute_dtype, select_keys
 
 f32 = jnp.float32
@@ -477,40 +477,15 @@ class Agent:
                           metrics={f"loss/{name}": loss, **prefixed(mets, f"{name}/")},
                           slow={name: new_slow})
 
-    def _select_params(self, finite, params: dict, old_params: dict) -> dict:
-        """The new params where ``finite``, else the old, chosen per optimiser group on the
-        flat vector that ``_apply`` stepped: the choice then fuses into the optimiser's own
-        kernel instead of copying every parameter into one concatenated vector twice."""
+    def _commit(self, ts: TrainState, params, slow, opt, retnorm, metrics, grads_norms):
+        """Apply the update only if every loss and gradient is finite (``commit``)."""
         groups = list(self._opt_group_names(params).values())
         grouped = {n for names in groups for n in names}
         groups += [(n,) for n in params if n not in grouped]   # a subclass's own networks
-        chosen = {}
-        for names in groups:
-            chosen.update(select_flat(finite, {n: params[n] for n in names},
-                                      {n: old_params[n] for n in names}))
-        return chosen
-
-    def _commit(self, ts: TrainState, params, slow, opt, retnorm, metrics, grads_norms):
-        """Apply the update only if every loss and gradient is finite."""
         with phase("commit"):
-            losses = {k: v for k, v in metrics.items() if k.startswith("loss/")}
-            # The barrier makes the check one small kernel whose flag the selects read. Without
-            # it XLA copies the check, with the last scalar ops of every loss it reads, into
-            # each fusion that selects a parameter leaf, about a third of the update's
-            # instructions (benchmarks/results/LEARNED.md).
-            finite = jax.lax.optimization_barrier(all_finite((losses, grads_norms)))
-            metrics = {**metrics, **{f"grad_norm/{k}": v for k, v in grads_norms.items()},
-                       "nonfinite": 1.0 - finite.astype(f32)}
-            keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-            params = self._select_params(finite, params, ts.params)
-            slow = {name: select_flat(finite, slow[name], ts.slow[name]) for name in slow}
-            opt = jax.tree.map(keep, opt, ts.opt)   # optax states are flat vectors already
-            retnorm = jax.tree.map(keep, retnorm, ts.retnorm)
-            new_ts = TrainState(params=params, slow=slow, opt=opt, retnorm=retnorm,
-                                updates=ts.updates + finite.astype(jnp.int32),
-                                skipped=ts.skipped + (~finite).astype(jnp.int32))
-        metrics = {k: jnp.asarray(v, f32) for k, v in metrics.items()}
-        return new_ts, metrics
+            return commit(ts, TrainState(params=params, slow=slow, opt=opt, retnorm=retnorm,
+                                         updates=ts.updates, skipped=ts.skipped),
+                          groups, metrics, grads_norms)
 
 
 def make_agent(config: AgentConfig, obs_spec: ObsSpec, action_spec: ActionSpec) -> Agent:

@@ -13,6 +13,8 @@ from jax.flatten_util import ravel_pytree
 
 from scaffolder_jax.dreamer.config import OptConfig
 
+f32 = jnp.float32
+
 sg = jax.lax.stop_gradient
 
 
@@ -135,3 +137,34 @@ def weighted_total(losses: dict, scales: dict, prefix: str):
         raise ValueError(f"loss terms {sorted(losses)} != scales {sorted(scales)}")
     total = jnp.mean(sum(scales[k] * losses[k] for k in losses))
     return total, {f"{prefix}{k}": jnp.mean(v) for k, v in losses.items()}
+
+
+def commit(old: TrainState, new: TrainState, groups: list[tuple], metrics: dict,
+           grads_norms: dict) -> tuple[TrainState, dict]:
+    """``new`` (params, slow copies, optimiser and return-normaliser states) if every loss and
+    gradient norm is finite, else ``old`` with the update counted as skipped; the metrics gain
+    the gradient norms and ``nonfinite``. ``groups``: the network names each optimiser steps on
+    one flat vector; params are chosen per group on that vector (``select_flat``), so that the
+    choice fuses into the optimiser's own kernel instead of copying every parameter into one
+    concatenated vector twice."""
+    losses = {k: v for k, v in metrics.items() if k.startswith("loss/")}
+    # The barrier makes the check one small kernel whose flag the selects read. Without it XLA
+    # copies the check, with the last scalar ops of every loss it reads, into each fusion that
+    # selects a parameter leaf, about a third of the update's instructions
+    # (benchmarks/results/LEARNED.md).
+    finite = jax.lax.optimization_barrier(all_finite((losses, grads_norms)))
+    metrics = {**metrics, **{f"grad_norm/{k}": v for k, v in grads_norms.items()},
+               "nonfinite": 1.0 - finite.astype(f32)}
+    keep = lambda a, b: jnp.where(finite, a, b)  # noqa: E731
+    params = {}
+    for names in groups:
+        params.update(select_flat(finite, {n: new.params[n] for n in names},
+                                  {n: old.params[n] for n in names}))
+    chosen = TrainState(
+        params=params,
+        slow={name: select_flat(finite, new.slow[name], old.slow[name]) for name in new.slow},
+        opt=jax.tree.map(keep, new.opt, old.opt),   # optax states are flat vectors already
+        retnorm=jax.tree.map(keep, new.retnorm, old.retnorm),
+        updates=old.updates + finite.astype(jnp.int32),
+        skipped=old.skipped + (~finite).astype(jnp.int32))
+    return chosen, {k: jnp.asarray(v, f32) for k, v in metrics.items()}
