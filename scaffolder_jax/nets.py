@@ -242,6 +242,13 @@ class ConvDecoder(nn.Module):
         return x.reshape(lead + x.shape[1:])
 
 
+def conv_module(module: type, remat: bool) -> type:
+    """``module`` (a CNN), or with ``remat`` the same module recomputed in the backward pass
+    from its input instead of keeping its activations: on a batch of 16 x 64 frames those are
+    gigabytes per layer (config.AgentConfig.cnn_remat). The parameters are the same."""
+    return nn.remat(module) if remat else module
+
+
 # --------------------------------------------------------------------------------------------
 # Multi-key encoder / decoder over the nested observation dict
 # --------------------------------------------------------------------------------------------
@@ -269,6 +276,7 @@ class Encoder(nn.Module):
     minres: int = 4
     symlog_inputs: bool = True
     dtype: DType = f32
+    remat: bool = False   # recompute the CNN in the backward pass (conv_module)
 
     @nn.compact
     def __call__(self, obs, priv_keep=None):
@@ -281,7 +289,8 @@ class Encoder(nn.Module):
         if self.image_keys:
             images = [keep(_get(obs, k).astype(f32) / 255.0 - 0.5, k[0]) for k in self.image_keys]
             x = jnp.concatenate(images, -1)
-            outputs.append(ConvEncoder(self.cnn_depth, self.minres, self.dtype, name="cnn")(x))
+            cnn = conv_module(ConvEncoder, self.remat)
+            outputs.append(cnn(self.cnn_depth, self.minres, self.dtype, name="cnn")(x))
         if self.vector_keys:
             vectors = []
             for k in self.vector_keys:
@@ -305,14 +314,16 @@ class Decoder(nn.Module):
     cnn_depth: int
     minres: int = 4
     dtype: DType = f32
+    remat: bool = False   # recompute the CNN in the backward pass (conv_module)
 
     @nn.compact
     def __call__(self, feat):
         out = {"target": {}, "privileged": {}}
         if self.image_keys:
             channels = [k[2][-1] for k in self.image_keys]
-            x = ConvDecoder(self.image_keys[0][2][0], sum(channels), self.cnn_depth, self.minres,
-                            self.dtype, name="cnn")(feat)
+            cnn = conv_module(ConvDecoder, self.remat)
+            x = cnn(self.image_keys[0][2][0], sum(channels), self.cnn_depth, self.minres,
+                    self.dtype, name="cnn")(feat)
             splits = np.cumsum(channels)[:-1].tolist()
             for k, image in zip(self.image_keys, jnp.split(x, splits, -1)):
                 out[k[0]][k[1]] = image

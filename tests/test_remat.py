@@ -1,7 +1,7 @@
-"""Imagination steps recomputed in the backward pass (config.AgentConfig.imag_remat,
-rssm.remat_step): the same values and gradients as keeping every intermediate, in the plain
-rollout and in the updates of Scaffolder (NLI and π⁺'s rollout in one scan) and DreamerV3, with
-the recomputation actually in the traced update.
+"""Imagination steps and image CNNs recomputed in the backward pass (config.AgentConfig
+.imag_remat, rssm.remat_step; .cnn_remat, nets.conv_module): the same values and gradients as
+keeping every intermediate, in the plain rollout and in the updates of Scaffolder (NLI and π⁺'s
+rollout in one scan) and DreamerV3, with the recomputation actually in the traced update.
 
 Recomputing runs the same operations again, so results are compared at float32 to rtol 1e-5,
 atol 1e-6 (XLA may fuse the recomputed steps differently). Debug size, CPU."""
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs_mjx.core import ActionSpec
+from envs_mjx.core import ActionSpec, ObsSpec, image, vector
 from scaffolder_jax.dreamer import rssm as rssm_lib
 from scaffolder_jax.dreamer.agent import Agent
 from scaffolder_jax.dreamer.config import apply_overrides, make_agent_config
@@ -49,10 +49,15 @@ def test_imagine_recomputed_equals_kept_with_gradients():
     assert float(jnp.abs(results[False][1][1]).sum()) > 0
 
 
-def agent(method: str, remat: bool) -> Agent:
-    config = apply_overrides(make_agent_config(method, "debug"),
-                             {**SMALL, "imag_remat": remat})
-    return Agent(config, VECTOR_SPEC, ActionSpec(ACTION))
+# a target camera and a privileged vector: both world models encode and decode an image
+IMAGE_SPEC = ObsSpec.from_keys(cam=image(16, 16, "target"), obs=vector(3, "target"),
+                               flag=vector(2, "privileged"))
+CASES = {"imag_remat": VECTOR_SPEC, "cnn_remat": IMAGE_SPEC}
+
+
+def agent(method: str, option: str, on: bool) -> Agent:
+    config = apply_overrides(make_agent_config(method, "debug"), {**SMALL, option: on})
+    return Agent(config, CASES[option], ActionSpec(ACTION))
 
 
 def has_remat(jaxpr) -> bool:
@@ -68,9 +73,11 @@ def has_remat(jaxpr) -> bool:
     return False
 
 
-@pytest.mark.parametrize("method", ["scaffolder", "dreamerv3"])
-def test_an_update_with_recomputed_imagination_equals_the_kept_one(method):
-    plain, recomputed = agent(method, False), agent(method, True)
+@pytest.mark.parametrize("method,option", [("scaffolder", "imag_remat"),
+                                           ("dreamerv3", "imag_remat"),
+                                           ("scaffolder", "cnn_remat")])
+def test_an_update_with_recomputed_steps_equals_the_kept_one(method, option):
+    plain, recomputed = agent(method, option, False), agent(method, option, True)
     state = jax.jit(plain.init)(jax.random.PRNGKey(0))
     batch, key = random_batch(plain), jax.random.PRNGKey(1)
     results = {}
@@ -93,7 +100,8 @@ def test_an_update_with_recomputed_imagination_equals_the_kept_one(method):
     assert max(jax.tree.leaves(moved)) > 0
 
 
+@pytest.mark.parametrize("field", ["imag_remat", "cnn_remat"])
 @pytest.mark.parametrize("value", [1, "yes", None])
-def test_a_bad_imag_remat_is_rejected_naming_the_field(value):
-    with pytest.raises(ValueError, match="imag_remat"):
-        apply_overrides(make_agent_config("scaffolder", "debug"), {"imag_remat": value})
+def test_a_bad_remat_choice_is_rejected_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        apply_overrides(make_agent_config("scaffolder", "debug"), {field: value})

@@ -351,6 +351,9 @@ class AgentConfig:
     # intermediate of every step and rollout row, most of a large visual update's memory.
     # Same values; more work in the backward pass.
     imag_remat: bool = False
+    # The same for the world models' image encoders and decoders (nets.conv_module): their
+    # activations on the batch's 1,024 frames are most of the rest of that memory.
+    cnn_remat: bool = False
     batch_size: int = 16
     batch_length: int = 64
     budget: int = 1_000_000        # env steps; only the guided_obs schedule reads it
@@ -367,9 +370,10 @@ class AgentConfig:
 
     def __post_init__(self):  # every construction, dataclasses.replace and override included
         validate_unroll("imag_unroll", self.imag_unroll)
-        if not isinstance(self.imag_remat, bool):
-            raise ValueError(f"invalid agent config: imag_remat must be true or false, got "
-                             f"{self.imag_remat!r}")
+        for name in ("imag_remat", "cnn_remat"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"invalid agent config: {name} must be true or false, got "
+                                 f"{getattr(self, name)!r}")
         check_ranges(self, {"dyn_free": NON_NEGATIVE, "rep_free": NON_NEGATIVE,
                             "horizon": AT_LEAST_1, "return_lambda": FRACTION,
                             "imag_horizon": AT_LEAST_1, "batch_size": AT_LEAST_1,

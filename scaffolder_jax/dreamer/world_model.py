@@ -134,11 +134,12 @@ class WorldModel:
         self.feat_size = r.deter + r.stoch * r.classes
         self.encoder = nets.Encoder(enc_keys.vectors, enc_keys.images, enc.mlp_layers,
                                     enc.mlp_units, enc.cnn_depth, enc.minres, enc.symlog_inputs,
-                                    dtype)
+                                    dtype, remat=config.cnn_remat)
         self.rssm = rssm_lib.RSSM(r.deter, r.units, r.stoch, r.classes, r.unimix, r.action_clip,
                                   dtype)
         self.decoder = nets.Decoder(dec_keys.vectors, dec_keys.images, dec.mlp_layers,
-                                    dec.mlp_units, dec.cnn_depth, dec.minres, dtype)
+                                    dec.mlp_units, dec.cnn_depth, dec.minres, dtype,
+                                    remat=config.cnn_remat)
         rh, ch = config.reward_head, config.cont_head
         self.bins = dists.symlog_bins(rh.bins)
         self.reward_head = nets.Head("symlog_disc", rh.bins, rh.layers, rh.units, rh.norm,
