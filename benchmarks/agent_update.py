@@ -18,21 +18,23 @@ import argparse
 import dataclasses
 import os
 import statistics
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks import common
+from benchmarks import common, compile_parts
 from envs_mjx import registry
 from experiments.settings import (UsageError, agent_config, apply_dotted, has_task_settings,
                                   task_settings)
 from scaffolder_jax.dreamer.agent import make_agent
 from scaffolder_jax.dreamer.config import AgentConfig, resolve_unroll
+from scaffolder_jax.runtime.device_turn import device_turn
 
 COLUMNS = ["env", "method", "size", "seeds", "precision", "compile_s", "update_ms",
-           "updates_per_s", "act_ms", "peak_mem_gb"]
+           "updates_per_s", "act_ms", "peak_mem_gb", "temp_bytes"]
 
 
 def random_batch(obs_spec, action_spec, shape, rng):
@@ -96,34 +98,43 @@ def measure(env_name, method, size, seeds, precision, iters, overrides=()):
     env, config, agent, update, (states, batch, keys, env_steps), compile_s = compiled_update(
         env_name, method, size, seeds, precision, overrides)
     rng = np.random.default_rng(1)
+    temp_bytes = compile_parts.temp_bytes(update)
 
     def run(states):
         return update(states, batch, keys, env_steps)[0]
 
-    times = []
-    start = time.perf_counter()
-    states = jax.block_until_ready(run(states))  # warm-up
-    compile_s += time.perf_counter() - start
-    for _ in range(iters):
-        begin = time.perf_counter()
-        states = jax.block_until_ready(run(states))
-        times.append(time.perf_counter() - begin)
-    update_s = statistics.median(times)
+    def say(message):
+        print(f"[agent_update] {message}", file=sys.stderr, flush=True)
 
-    num_envs = task_settings(env_name).num_envs if has_task_settings(env_name) else 4
-    obs = random_batch(env.obs_spec, env.action_spec, (seeds, num_envs), rng)["obs"]
-    carry = jax.vmap(lambda _: agent.initial_carry(num_envs))(keys)
-    first = jnp.ones((seeds, num_envs), bool)
-    policy = jnp.zeros((seeds, num_envs), bool)
-    act = jax.jit(jax.vmap(agent.act))
-    jax.block_until_ready(act(states, carry, obs, first, keys, policy))
-    act_s, _ = timed(act, states, carry, obs, first, keys, policy, iters=iters)
+    # benchmarks started together on one device (SCAFFOLDER_DEVICE_TURN) compile at once but
+    # time one at a time
+    with device_turn(say):
+        times = []
+        start = time.perf_counter()
+        states = jax.block_until_ready(run(states))  # warm-up
+        compile_s += time.perf_counter() - start
+        for _ in range(iters):
+            begin = time.perf_counter()
+            states = jax.block_until_ready(run(states))
+            times.append(time.perf_counter() - begin)
+        update_s = statistics.median(times)
+
+        num_envs = task_settings(env_name).num_envs if has_task_settings(env_name) else 4
+        obs = random_batch(env.obs_spec, env.action_spec, (seeds, num_envs), rng)["obs"]
+        carry = jax.vmap(lambda _: agent.initial_carry(num_envs))(keys)
+        first = jnp.ones((seeds, num_envs), bool)
+        policy = jnp.zeros((seeds, num_envs), bool)
+        act = jax.jit(jax.vmap(agent.act))
+        jax.block_until_ready(act(states, carry, obs, first, keys, policy))
+        act_s, _ = timed(act, states, carry, obs, first, keys, policy, iters=iters)
+        peak_mem_gb = common.peak_memory_gb()
     return {"env": env_name, "method": method, "size": config.size, "seeds": seeds,
             "precision": precision, "compile_s": compile_s, "update_ms": 1e3 * update_s,
             "updates_per_s": 1.0 / update_s, "act_ms": 1e3 * act_s, "act_envs": num_envs,
             "overrides": [f"--{key}={value}" for key, value in overrides],
             "unroll": [resolve_unroll(config.rssm.unroll), resolve_unroll(config.imag_unroll)],
-            "peak_mem_gb": common.peak_memory_gb(), "batch": [config.batch_size,
+            "peak_mem_gb": peak_mem_gb, "temp_bytes": temp_bytes,
+            "batch": [config.batch_size,
                                                               config.batch_length],
             "imag_horizon": config.imag_horizon, "device": jax.devices()[0].device_kind,
             "date": common.utc_date(), "card": common.card_name(), "bench": "agent_update",
