@@ -233,6 +233,18 @@ BENCHMARKS: tuple[Benchmark, ...] = (
     Benchmark("cube_small_dreamerv3_seeds8", "benchmarks.throughput",
               (*CUBE_SMALL, "--method=dreamerv3", "--seeds=8"), 260,
               "dreamerv3 small blind_cube with 8 seeds", ("extra",)),
+    Benchmark("update_large_imag_remat", "benchmarks.agent_update",
+              (*UPDATE_LARGE, "--agent.imag_remat=true"), 150,
+              "one large scaffolder update with each imagination step recomputed in the "
+              "backward pass: what the memory option costs", ("extra",)),
+    Benchmark("visual_update_seeds", "benchmarks.agent_update",
+              ("--env=visual_cube", "--method=scaffolder", "--seeds=1,3", "--iters=5",
+               "--agent.imag_remat=true", "--agent.cnn_remat=true"), 420,
+              "visual_cube's large scaffolder update with both recompute options at 1 and 3 "
+              "vmapped seeds: per-seed cost and temporaries of the S3 runs", ("extra",)),
+    Benchmark("visual_update_dreamerv3_seeds", "benchmarks.agent_update",
+              ("--env=visual_cube", "--method=dreamerv3", "--seeds=1,3", "--iters=5"), 300,
+              "the same for dreamerv3, plain", ("extra",)),
     Benchmark("profile_unfused", "benchmarks.update_profile",
               (*PROFILE_LARGE, "--agent.imag_fused=False"), 200,
               "the large profile with the two actors' rollouts in two scans", ("extra",)),
