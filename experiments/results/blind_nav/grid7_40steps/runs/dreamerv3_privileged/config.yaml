@@ -3,7 +3,7 @@ method: dreamerv3_privileged
 size: debug
 logdir: /tmp/bn/cmp/runs/dreamerv3_privileged
 run:
-  steps: 60000
+  steps: 100000
   num_envs: 2
   train_ratio: 32
   replay_size: 2000
@@ -137,7 +137,7 @@ agent:
   imag_remat: false
   batch_size: 4
   batch_length: 8
-  budget: 60000
+  budget: 100000
   precision: float32
   ignore_keys:
   - sim_state
