@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -342,7 +343,10 @@ def needs_log_axis(last_steps: list[int]) -> bool:
     return bool(positive) and max(positive) >= LOG_AXIS_RATIO * min(positive)
 
 
-def plot_curves(runs: list[Run], env: str, path: pathlib.Path) -> None:
+def plot_curves(runs: list[Run], env: str, path: pathlib.Path,
+                references: tuple[tuple[str, float], ...] = ()):
+    """``curves.png``; ``references``: (label, score) pairs drawn as dotted horizontal lines,
+    (a task's optimum, a random policy's score). Returns the figure."""
     # Figure with the Agg canvas directly: no pyplot, so no global backend or figure state.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -365,6 +369,9 @@ def plot_curves(runs: list[Run], env: str, path: pathlib.Path) -> None:
         if explore_steps:
             axes.plot(explore_steps, explore_medians, linestyle="--", color=line.get_color(),
                       label=f"{run.name} π⁺ (privileged, not deployed)")
+    for (label, value), style in zip(references, itertools.cycle([":", "-.", (0, (1, 4))])):
+        axes.axhline(value, linestyle=style, color="0.3", linewidth=1.2,
+                     label=f"{label} ({value:g})")
     if needs_log_axis(last_steps):
         axes.set_xscale("symlog", linthresh=min(s for s in last_steps if s > 0) / 10)
     axes.set_title(f"{env}: median over seeds ± standard error")
@@ -374,12 +381,14 @@ def plot_curves(runs: list[Run], env: str, path: pathlib.Path) -> None:
         axes.legend(fontsize="small")
     axes.grid(alpha=0.3)
     figure.savefig(path, dpi=120)
+    return figure
 
 
-def write_summary(runs: list[Run], env: str, command: str, out: pathlib.Path) -> dict:
+def write_summary(runs: list[Run], env: str, command: str, out: pathlib.Path,
+                  references: tuple[tuple[str, float], ...] = ()) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results = summarise(runs)
-    plot_curves(runs, env, out / "curves.png")
+    plot_curves(runs, env, out / "curves.png", references)
     (out / "summary.json").write_text(summary_json(env, command, results))
     (out / "summary.md").write_text(summary_markdown(env, command, results))
     return results
@@ -620,6 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--concurrent", action="store_true",
                         help="train every method at once, as parallel processes on the same "
                              "machine (each with an equal share of the accelerator's memory)")
+    parser.add_argument("--reference", default="", metavar="LABEL=SCORE[,LABEL=SCORE]",
+                        help="dotted horizontal lines on curves.png, e.g. 'blind optimum=0.833,"
+                             "random walk=0.326'")
     parser.add_argument("--take_turns", action="store_true",
                         help="start every method at once so that their compiles overlap, but "
                              "let them train one at a time, each with the whole accelerator "
@@ -645,6 +657,22 @@ def parse_methods(text: str) -> list[str]:
     return names
 
 
+def parse_references(text: str) -> tuple[tuple[str, float], ...]:
+    """``LABEL=SCORE[,LABEL=SCORE]`` → ((label, score), ...)."""
+    references = []
+    for item in (part.strip() for part in text.split(",") if part.strip()):
+        label, _, value = item.rpartition("=")
+        try:
+            score = float(value)
+        except ValueError:
+            score = math.nan
+        if not label.strip() or not math.isfinite(score):
+            raise UsageError(f"--reference: {item!r} is not LABEL=SCORE (a label and a finite "
+                             f"number), e.g. --reference='blind optimum=0.833,random walk=0.326'")
+        references.append((label.strip(), score))
+    return tuple(references)
+
+
 def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     try:  # before the parser is built: its help and the --env check list registered tasks
         settings.import_modules(settings.import_module_flag(argv))
@@ -654,6 +682,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     if args.env not in valid_envs():
         raise UsageError(f"--env={args.env}: unknown env; valid envs: {', '.join(valid_envs())}")
     args.methods = parse_methods(args.methods)
+    args.reference = parse_references(args.reference)
     if not args.plot_only:
         if not args.methods:
             raise UsageError("--methods: name at least one method; valid methods: "
@@ -694,7 +723,7 @@ def main(argv: list[str] | None = None, launch: Launcher = start_method) -> int:
             print(f"note: left out runs of another env than {args.env}: {', '.join(other_env)}")
         runs = [run for run in runs if run.name not in other_env]
         if runs:
-            write_summary(runs, args.env, command, args.out)
+            write_summary(runs, args.env, command, args.out, args.reference)
         return runs
 
     outcome = Outcome(codes={}, stopped=[], skipped=[])

@@ -155,6 +155,30 @@ def test_plot_only_writes_the_png_json_and_markdown(tmp_path, capsys):
     assert summary["methods"]["scaffolder"]["normalised"] is None
 
 
+def test_references_are_drawn_as_labelled_horizontal_lines(tmp_path):
+    _write_all(tmp_path)
+    runs = compare.read_runs(tmp_path / "runs")
+    figure = compare.plot_curves(runs, "blind_nav", tmp_path / "curves.png",
+                                 (("blind optimum", 0.833), ("random walk", 0.326)))
+    lines = {line.get_label(): line for line in figure.axes[0].lines}
+    for label, value in (("blind optimum (0.833)", 0.833), ("random walk (0.326)", 0.326)):
+        ys = lines[label].get_ydata()
+        assert list(ys) == [value, value]   # flat across the plot
+    argv = ["--env=blind_nav", "--plot_only", f"--out={tmp_path}",
+            "--reference=blind optimum=0.833"]
+    assert compare.main(argv) == 0
+    assert "--reference" in json.loads((tmp_path / "summary.json").read_text())["command"]
+
+
+@pytest.mark.parametrize("text", ["0.8", "optimum=", "=0.5", "optimum=high", "optimum=nan"])
+def test_a_bad_reference_exits_2_naming_the_flag(tmp_path, capsys, text):
+    _write_all(tmp_path)
+    assert compare.main(["--env=blind_nav", "--plot_only", f"--out={tmp_path}",
+                         f"--reference={text}"]) == 2
+    err = capsys.readouterr().err
+    assert "--reference" in err and "LABEL=SCORE" in err and len(err.splitlines()) == 1
+
+
 def test_plot_only_without_runs_exits_2(tmp_path, capsys):
     assert compare.main(["--env=blind_nav", "--plot_only", f"--out={tmp_path}"]) == 2
     err = capsys.readouterr().err
