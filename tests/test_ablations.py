@@ -5,7 +5,7 @@ import json
 import pytest
 
 from experiments import ablations, compare
-from tests.test_compare import _write_run
+from tests.test_compare import write_run
 
 SCORES = {
     "dreamerv3": {0: [0.0, 0.0, 0.0], 1000: [0.0, 0.1, 0.2]},
@@ -15,13 +15,13 @@ SCORES = {
 
 
 def _runs(tmp_path):
-    return [f"{name}={_write_run(tmp_path / 'somewhere' / name, name, scores)}"
+    return [f"{name}={write_run(tmp_path / 'somewhere' / name, name, scores)}"
             for name, scores in SCORES.items()]
 
 
 def test_labels_seeds_normalisation_and_reference_test(tmp_path):
     out = tmp_path / "out"
-    bc = _write_run(tmp_path / "bc" / "runs" / "dreamerv3_bc", "dreamerv3_bc",
+    bc = write_run(tmp_path / "bc" / "runs" / "dreamerv3_bc", "dreamerv3_bc",
                     {0: [0.0] * 3, 1000: [0.3, 0.4, 0.5]})
     code = ablations.main(["--env=blind_nav", f"--out={out}", "--seeds=0,1", *_runs(tmp_path),
                            f"bc_0.1={bc}", f"missing={tmp_path / 'nothing'}"])

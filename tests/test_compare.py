@@ -25,7 +25,7 @@ SCORES = {
 }
 
 
-def _write_run(logdir, method, scores, episodes=4, eval_episodes=4, env="blind_nav"):
+def write_run(logdir, method, scores, episodes=4, eval_episodes=4, env="blind_nav"):
     """A run folder as experiments.run writes it; ``episodes=None`` leaves ``episode_scores``
     out of the records (older runs), so the config's ``run.eval_episodes`` counts."""
     logdir = pathlib.Path(logdir)
@@ -50,10 +50,10 @@ def _write_run(logdir, method, scores, episodes=4, eval_episodes=4, env="blind_n
 
 def _write_all(out):
     runs = out / "runs"
-    _write_run(runs / "dreamerv3", "dreamerv3", SCORES["dreamerv3"])
-    _write_run(runs / "dreamerv3_privileged", "dreamerv3_privileged",
+    write_run(runs / "dreamerv3", "dreamerv3", SCORES["dreamerv3"])
+    write_run(runs / "dreamerv3_privileged", "dreamerv3_privileged",
                SCORES["dreamerv3_privileged"], episodes=None, eval_episodes=5)
-    _write_run(runs / "scaffolder", "scaffolder", SCORES["scaffolder"], episodes=6)
+    write_run(runs / "scaffolder", "scaffolder", SCORES["scaffolder"], episodes=6)
     # A resumed run evaluated step 2000 of dreamerv3's seed 0 again: the later line counts.
     with open(runs / "dreamerv3" / "scores.jsonl", "r+") as f:
         text = f.read()
@@ -230,7 +230,7 @@ def _fake_launcher(calls, fail=(), codes=None):
         if method in fail:
             return _FinishedProcess((codes or {}).get(method, 1))
         logdir = next(a.split("=", 1)[1] for a in command if a.startswith("--logdir="))
-        _write_run(logdir, method, SCORES[method])
+        write_run(logdir, method, SCORES[method])
         return _FinishedProcess(0)
     return launch
 
@@ -303,7 +303,7 @@ class _LiveProcess:
 def _live_launcher(calls, processes, ignoring=()):
     def launch(method, command, extra_env):
         logdir = next(a.split("=", 1)[1] for a in command if a.startswith("--logdir="))
-        _write_run(logdir, method, SCORES[method])   # evaluations so far
+        write_run(logdir, method, SCORES[method])   # evaluations so far
         calls.append((method, extra_env, [m for m, p in processes.items() if p.code is None]))
         processes[method] = _LiveProcess(ignores_sigterm=method in ignoring)
         return processes[method]
@@ -445,7 +445,7 @@ def test_the_summary_warns_when_the_upper_bound_has_not_learnt(tmp_path):
 
 def test_the_privileged_policy_is_drawn_where_the_run_evaluated_it(tmp_path):
     logdir = tmp_path / "scaffolder"
-    _write_run(logdir, "scaffolder", SCORES["scaffolder"])
+    write_run(logdir, "scaffolder", SCORES["scaffolder"])
     with open(logdir / "scores.jsonl", "a") as f:
         for seed, score in zip(SEEDS, (0.2, 0.4, 0.9)):
             f.write(json.dumps({"step": 1000, "seed": seed, "policy": "explore",

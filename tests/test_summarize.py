@@ -7,7 +7,7 @@ import pytest
 from experiments import summarize
 
 
-def _write_run(folder, method, scores, metrics=()):
+def write_run(folder, method, scores, metrics=()):
     folder.mkdir()
     (folder / "config.yaml").write_text(f"env: blind_nav\nmethod: {method}\n")
     lines = [json.dumps({"step": step, "seed": seed, "policy": policy, "score": score,
@@ -25,12 +25,12 @@ def _chunk(step, seed, env_rate, update_rate, updates):
 
 
 def test_scores_are_averaged_over_seeds_and_incomplete_steps_left_out(tmp_path):
-    scaffolder = _write_run(tmp_path / "a", "scaffolder", [
+    scaffolder = write_run(tmp_path / "a", "scaffolder", [
         (0, 0, "target", 0.2), (0, 1, "target", 0.4), (0, 0, "explore", 1.0),
         (0, 1, "explore", 0.0),
         (5000, 0, "target", 0.6), (5000, 1, "target", 1.0),
         (10000, 0, "target", 0.9)])          # seed 1 never reached 10k: not shown
-    dreamer = _write_run(tmp_path / "b", "dreamerv3", [
+    dreamer = write_run(tmp_path / "b", "dreamerv3", [
         (0, 0, "target", 0.3), (0, 1, "target", 0.3), (5000, 0, "target", 0.5),
         (5000, 1, "target", 0.5), (10000, 0, "target", 0.7), (10000, 1, "target", 0.5)])
     text = summarize.summarize([scaffolder, dreamer])
@@ -53,7 +53,7 @@ def test_speed_is_the_median_over_chunks_of_the_first_seed(tmp_path):
     metrics = [_chunk(1000, 0, 100.0, 3.0, 31), _chunk(1000, 1, 100.0, 3.0, 31),
                _chunk(2000, 0, 300.0, 9.0, 62), _chunk(2000, 1, 300.0, 9.0, 62),
                _chunk(3000, 0, 200.0, 6.0, 93), _chunk(3000, 1, 200.0, 6.0, 93)]
-    run = _write_run(tmp_path / "a", "dreamerv3", [(0, 0, "target", 0.0)], metrics)
+    run = write_run(tmp_path / "a", "dreamerv3", [(0, 0, "target", 0.0)], metrics)
     speed = summarize.speed_summary(summarize.read_jsonl(run / "metrics.jsonl"))
     assert speed == {"env_steps": 3000, "updates": 93, "env_steps_per_s": 200.0,
                      "updates_per_s": 6.0}
@@ -61,8 +61,8 @@ def test_speed_is_the_median_over_chunks_of_the_first_seed(tmp_path):
 
 
 def test_two_runs_of_one_method_keep_apart_and_a_missing_folder_exits_2(tmp_path, capsys):
-    first = _write_run(tmp_path / "seed_a", "dreamerv3", [(0, 0, "target", 0.0)])
-    second = _write_run(tmp_path / "seed_b", "dreamerv3", [(0, 0, "target", 1.0)])
+    first = write_run(tmp_path / "seed_a", "dreamerv3", [(0, 0, "target", 0.0)])
+    second = write_run(tmp_path / "seed_b", "dreamerv3", [(0, 0, "target", 1.0)])
     assert "| env step | dreamerv3 | dreamerv3 (seed_b) |" in summarize.summarize([first,
                                                                                   second])
     with pytest.raises(SystemExit) as exit_info:
@@ -71,7 +71,7 @@ def test_two_runs_of_one_method_keep_apart_and_a_missing_folder_exits_2(tmp_path
 
 
 def test_three_seeds_give_the_standard_error_and_the_episode_count(tmp_path):
-    run = _write_run(tmp_path / "a", "dreamerv3", [
+    run = write_run(tmp_path / "a", "dreamerv3", [
         (0, 0, "target", 0.0), (0, 1, "target", 0.3), (0, 2, "target", 0.9)])
     records = summarize.read_jsonl(run / "scores.jsonl")
     for record in records:
@@ -86,7 +86,7 @@ def test_three_seeds_give_the_standard_error_and_the_episode_count(tmp_path):
 
 
 def test_a_folder_of_runs_is_read_and_a_folder_without_runs_exits_2(tmp_path, capsys):
-    _write_run(tmp_path / "runs" / "a" if (tmp_path / "runs").mkdir() else tmp_path / "runs" / "a",
+    write_run(tmp_path / "runs" / "a" if (tmp_path / "runs").mkdir() else tmp_path / "runs" / "a",
                "dreamerv3", [(0, 0, "target", 0.5)])
     assert "| 0 | 0.500 ± 0.000 (n=1) |" in summarize.summarize([tmp_path / "runs"])
     (tmp_path / "empty" / "sub").mkdir(parents=True)
@@ -99,12 +99,12 @@ def test_runs_are_found_at_any_depth_and_not_inside_a_run(tmp_path):
     # experiments/results/<task>/ holds runs one and two levels down, as car_flag's does
     (tmp_path / "gamma98" / "runs").mkdir(parents=True)
     (tmp_path / "runs").mkdir()
-    deep = _write_run(tmp_path / "gamma98" / "runs" / "scaffolder", "scaffolder",
+    deep = write_run(tmp_path / "gamma98" / "runs" / "scaffolder", "scaffolder",
                       [(0, 0, "target", 0.25)])
-    shallow = _write_run(tmp_path / "runs" / "scaffolder", "scaffolder",
+    shallow = write_run(tmp_path / "runs" / "scaffolder", "scaffolder",
                          [(0, 0, "target", 0.75)])
     (deep / "tb" / "seed_0").mkdir(parents=True)   # a run's own folders are not runs
-    _write_run(deep / "tb" / "seed_0" / "nested", "dreamerv3", [(0, 0, "target", 0.5)])
+    write_run(deep / "tb" / "seed_0" / "nested", "dreamerv3", [(0, 0, "target", 0.5)])
     assert summarize.find_runs([tmp_path]) == [deep, shallow]
     text = summarize.summarize([tmp_path])
     assert "0.250 ± 0.000" in text and "0.750 ± 0.000" in text and "dreamerv3" not in text
