@@ -24,6 +24,8 @@ PROGRAMS = {
     "scaffolder-summarize": ("summarize", False),
     "scaffolder-td-lambda": ("td_lambda", True),
     "scaffolder-monkey-controller": ("monkey_controller", False),
+    "scaffolder-ablations": ("ablations", False),
+    "scaffolder-blind-nav-bounds": ("blind_nav_bounds", False),
 }
 
 
@@ -61,3 +63,11 @@ def td_lambda() -> int:
 
 def monkey_controller() -> int:
     return launch(*PROGRAMS["scaffolder-monkey-controller"])
+
+
+def ablations() -> int:
+    return launch(*PROGRAMS["scaffolder-ablations"])
+
+
+def blind_nav_bounds() -> int:
+    return launch(*PROGRAMS["scaffolder-blind-nav-bounds"])
