@@ -6,7 +6,6 @@ rollout in one scan) and DreamerV3, with the recomputation actually in the trace
 Recomputing runs the same operations again, so results are compared at float32 to rtol 1e-5,
 atol 1e-6 (XLA may fuse the recomputed steps differently). Debug size, CPU."""
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -19,30 +18,15 @@ from scaffolder_jax.dreamer.agent import Agent
 from scaffolder_jax.dreamer.config import apply_overrides, make_agent_config
 from scaffolder_jax.sizes import SIZES
 from tests.test_agent import SMALL, random_batch
-from tests.test_unroll import ACTION, ATOL, RTOL, VECTOR_SPEC, assert_trees_close, uniform
+from tests.test_unroll import (ACTION, ATOL, RTOL, VECTOR_SPEC, assert_trees_close,
+                               imagine_value_and_grads)
 
 
 def test_imagine_recomputed_equals_kept_with_gradients():
     s = SIZES["debug"]
     rssm = rssm_lib.RSSM(s.deter, s.rssm_units, s.stoch, s.classes)
     params = rssm_lib.init_params(rssm, jax.random.PRNGKey(0), ACTION, 6)
-    starts, horizon = 3, 5
-    start = rssm_lib.initial_state(rssm, params, (starts,))
-    shapes = rssm_lib.imagine_noise_shapes(rssm, starts, ACTION, horizon)
-    keys = jax.random.split(jax.random.PRNGKey(1), len(shapes))
-    noise = {name: uniform(k, shape) for k, (name, shape) in zip(keys, shapes.items())}
-    weight = jax.random.normal(jax.random.PRNGKey(2), (rssm.deter, ACTION)) * 0.3
-
-    def run(remat, params, weight):
-        def policy(state, u):
-            return jnp.tanh(state["deter"] @ weight) + 0.1 * u, u.sum(-1)
-
-        states, actions, aux = rssm_lib.imagine(rssm, params, start, policy, horizon, noise,
-                                                remat=remat)
-        return jnp.sum(states["deter"] ** 2) + jnp.sum(actions * aux[..., None]), states
-
-    results = {remat: jax.jit(jax.value_and_grad(functools.partial(run, remat),
-                                                 argnums=(0, 1), has_aux=True))(params, weight)
+    results = {remat: imagine_value_and_grads(rssm, params, remat=remat)
                for remat in (False, True)}
     assert_trees_close(results[True], results[False])
     # the gradient is not trivially zero: the comparison has something to compare

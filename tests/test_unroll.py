@@ -87,27 +87,34 @@ def test_observe_unrolled_equals_rolled_with_gradients(cells):
         assert_trees_close(grads, grads_ref)
 
 
-def test_imagine_unrolled_equals_rolled_with_gradients(cells):
-    rssm, params = cells[0]
-    starts, horizon = 3, 5  # unroll 4: one unrolled iteration plus a remainder of 1
+def imagine_value_and_grads(rssm, params, horizon: int = 5, **options):
+    """A rollout of ``horizon`` steps from 3 initial states under a fixed tanh policy, its scalar
+    objective and the gradients w.r.t. the RSSM params and the policy weight:
+    ((total, (states, actions, aux)), (params grads, weight grad)). ``options`` go to
+    ``rssm.imagine`` (unroll, remat)."""
+    starts = 3
     start = rssm_lib.initial_state(rssm, params, (starts,))
     shapes = rssm_lib.imagine_noise_shapes(rssm, starts, ACTION, horizon)
     keys = jax.random.split(jax.random.PRNGKey(1), len(shapes))
     noise = {name: uniform(k, shape) for k, (name, shape) in zip(keys, shapes.items())}
     weight = jax.random.normal(jax.random.PRNGKey(2), (rssm.deter, ACTION)) * 0.3
 
-    def run(unroll, params, weight):
+    def run(params, weight):
         def policy(state, u):
             return jnp.tanh(state["deter"] @ weight) + 0.1 * u, u.sum(-1)
 
         states, actions, aux = rssm_lib.imagine(rssm, params, start, policy, horizon, noise,
-                                                unroll=unroll)
+                                                **options)
         total = jnp.sum(states["deter"] ** 2) + jnp.sum(actions * aux[..., None])
         return total, (states, actions, aux)
 
-    results = {unroll: jax.jit(jax.value_and_grad(functools.partial(run, unroll),
-                                                  argnums=(0, 1), has_aux=True))(params, weight)
-               for unroll in (1, 4)}
+    return jax.jit(jax.value_and_grad(run, argnums=(0, 1), has_aux=True))(params, weight)
+
+
+def test_imagine_unrolled_equals_rolled_with_gradients(cells):
+    rssm, params = cells[0]
+    # horizon 5, unroll 4: one unrolled iteration plus a remainder of 1
+    results = {unroll: imagine_value_and_grads(rssm, params, unroll=unroll) for unroll in (1, 4)}
     assert_trees_close(results[4], results[1])
     np.testing.assert_array_equal(results[4][0][1][0]["stoch"], results[1][0][1][0]["stoch"])
 
